@@ -1,0 +1,42 @@
+# The two commands: `make demo` and `make test`. Both create .venv and install what is missing.
+PY ?= python3
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+PYTEST := $(PYTHON) -m pytest
+
+.PHONY: install demo test test-quick test-all bench clean
+
+$(PYTHON):
+	$(PY) -m venv $(VENV)
+	$(PYTHON) -m pip install -q --upgrade pip
+
+$(STAMP): pyproject.toml scripts/install_system_deps.sh | $(PYTHON)
+	bash scripts/install_system_deps.sh
+	$(PYTHON) -m pip install -q torch==2.13.0
+	$(PYTHON) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job: the scripted pouring demonstrator, writing a video and printing its success.
+demo: $(STAMP)
+	$(PYTHON) -m tasks.pour --demo --dof 3 --seed 0 --episodes 1 --out out/demo
+
+## Everything but the tests marked slow (keeps under 15 minutes on a 2-vCPU machine).
+test: $(STAMP)
+	$(PYTEST) -m "not slow" -q
+
+## The fastest subset, for development loops.
+test-quick: $(STAMP)
+	$(PYTEST) -m "not slow" -q -x --ignore=tests/test_tasks_pour.py
+
+## All tests, slow ones included.
+test-all: $(STAMP)
+	$(PYTEST) -q
+
+bench: $(STAMP)
+	$(PYTHON) -m tools.bench all
+
+clean:
+	rm -rf out .pytest_cache

@@ -1,0 +1,1 @@
+"""Things a person runs beside the library: benchmarks, the flow visualizer, plots. Nothing imports tools."""
