@@ -1,0 +1,137 @@
+"""A dynamic floating ball: a rigid sphere with two-way coupling to the fluid (SDF-contact route).
+
+Fluid particles are projected out of the sphere (radius + collision distance); the displacement
+each particle receives from it is its momentum gain, and the ball takes the opposite impulse, so
+buoyancy and drag come from the same pressure that holds the water. Gravity acts on the ball;
+kinematic tools, the floor and the world box push it out and cancel its approaching velocity
+relative to them (so a ladle can carry it). The sphere does not spin (frictionless contact).
+Units: metres, seconds, kilograms; world frame.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from .sdf import ShapeTable, vec3
+
+
+@ti.data_oriented
+class FloatingBall:
+    def __init__(self, max_particles: int, shapes: ShapeTable, domain_lo, domain_hi) -> None:
+        self.shapes = shapes
+        self.active = ti.field(ti.i32, shape=())
+        self.radius = ti.field(ti.f32, shape=())
+        self.mass = ti.field(ti.f32, shape=())
+        self.center = ti.Vector.field(3, ti.f32, shape=())
+        self.velocity = ti.Vector.field(3, ti.f32, shape=())
+        self.push = ti.Vector.field(3, ti.f32, shape=max_particles)  # per-particle push this substep
+        # Curvature correction of the ghost-fluid density behind the ball's surface, tabulated over
+        # the distance from the surface d in [0, h]: (ghost density of a ball) / (of a half-space).
+        self.table_size = 64
+        self.curvature = ti.field(ti.f32, shape=self.table_size)
+        self.table_h = ti.field(ti.f32, shape=())
+        self.lo = ti.Vector(list(domain_lo))
+        self.hi = ti.Vector(list(domain_hi))
+
+    def set(self, active: bool, radius: float = 0.0, mass: float = 0.0, center=(0, 0, 0), velocity=(0, 0, 0),
+            kernel_radius: float = 0.033):
+        if active:
+            self.curvature.from_numpy(curvature_table(radius, kernel_radius, self.table_size))
+            self.table_h[None] = kernel_radius
+        self.active[None] = int(active)
+        self.radius[None] = radius
+        self.mass[None] = mass
+        self.center[None] = list(map(float, center))
+        self.velocity[None] = list(map(float, velocity))
+
+    @ti.func
+    def curvature_factor(self, d):
+        """Ghost density of the ball relative to a flat wall at distance d from its surface, and its d-slope."""
+        u = ti.min(ti.max(d, 0.0) / self.table_h[None], 1.0) * (self.table_size - 1)
+        i0 = ti.min(ti.cast(ti.floor(u), ti.i32), self.table_size - 2)
+        f = u - i0
+        value = (1.0 - f) * self.curvature[i0] + f * self.curvature[i0 + 1]
+        slope = (self.curvature[i0 + 1] - self.curvature[i0]) * (self.table_size - 1) / self.table_h[None]
+        return value, slope
+
+    @ti.func
+    def contact(self, p, clearance):
+        """Push of world point p out of the ball to `clearance` beyond its surface (zero if clear)."""
+        dp = vec3(0.0, 0.0, 0.0)
+        if self.active[None]:
+            r = p - self.center[None]
+            dist = r.norm()
+            reach = self.radius[None] + clearance
+            if dist < reach:
+                n = vec3(0.0, 1.0, 0.0)
+                if dist > 1e-9:
+                    n = r / dist
+                dp = (reach - dist) * n
+        return dp
+
+    @ti.func
+    def resolve_solids(self, dt):
+        """Keep the ball out of tools, the floor and the world box (run serially, one thread)."""
+        c = self.center[None]
+        v = self.velocity[None]
+        rad = self.radius[None]
+        for k in range(self.shapes.count[None]):
+            d = self.shapes.sdf(k, c)
+            if d < rad:
+                n = self.shapes.normal(k, c)
+                c += (rad - d) * n
+                v_tool = self.shapes.displacement(k, c) / dt
+                vn = (v - v_tool).dot(n)
+                if vn < 0:
+                    v -= vn * n
+        for a in ti.static(range(3)):
+            if c[a] < self.lo[a] + rad:
+                c[a] = self.lo[a] + rad
+                v[a] = ti.max(v[a], 0.0)
+            if c[a] > self.hi[a] - rad:
+                c[a] = self.hi[a] - rad
+                v[a] = ti.min(v[a], 0.0)
+        self.center[None] = c
+        self.velocity[None] = v
+
+    @ti.kernel
+    def predict(self, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
+        """Gravity, advance the centre, then keep it out of solids."""
+        if self.active[None]:
+            self.velocity[None] += dt * vec3(gx, gy, gz)
+            self.center[None] += dt * self.velocity[None]
+            self.resolve_solids(dt)
+
+    @ti.kernel
+    def apply_fluid_impulse(self, n: ti.i32, particle_mass: ti.f32, dt: ti.f32):
+        """Sum the particles' pushes in a fixed order (bit-reproducible) and take the opposite impulse."""
+        if self.active[None]:
+            total = vec3(0.0, 0.0, 0.0)
+            for i in range(n):  # inside `if`: a serial loop
+                total += self.push[i]
+                self.push[i] = vec3(0.0, 0.0, 0.0)
+            dv = -particle_mass * total / (dt * self.mass[None])
+            self.velocity[None] += dv
+            self.center[None] += dv * dt
+            self.resolve_solids(dt)
+
+
+def curvature_table(radius: float, h: float, size: int) -> np.ndarray:
+    """(ghost density of a ball of `radius`) / (of a half-space) at distances d = 0..h from the surface.
+
+    Both are continuum integrals of the poly6 kernel over the solid: for a point at distance D from
+    the ball's centre, the kernel shell of radius rho overlaps the ball in a cap of area
+    2 pi rho^2 (1 - cos theta), cos theta = (D^2 + rho^2 - R^2) / (2 D rho).
+    """
+    rho = np.linspace(0.0, h, 401)[1:]
+    w = (h * h - rho * rho) ** 3  # poly6 up to its constant
+    out = np.ones(size, np.float32)
+    for i, d in enumerate(np.linspace(0.0, h, size)):
+        dist = radius + d
+        cos_sphere = np.clip((dist ** 2 + rho ** 2 - radius ** 2) / (2 * dist * rho), -1, 1)
+        cos_plane = np.clip(d / rho, -1, 1)
+        sphere = np.sum(w * rho ** 2 * (1 - cos_sphere))
+        plane = np.sum(w * rho ** 2 * (1 - cos_plane))
+        out[i] = sphere / plane if plane > 0 else 1.0
+    return out

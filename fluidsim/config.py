@@ -1,0 +1,196 @@
+"""`SimConfig`: every tunable of the PBF simulator, with its unit, and the constants derived from it.
+
+Defaults match the water of SoftGym's FleX scenes (rest spacing 0.55 x 0.033 m, inner step 0.01 s,
+2 substeps, 4 solver iterations). Derived constants - rest density, the relaxation epsilon and the
+s_corr strength - come from a lattice sum of the kernel at the rest spacing (`derived()`), so they
+follow the spacing and kernel radius instead of being typed in.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator settings. Lengths in metres, times in seconds, world frame y-up, floor at y = 0."""
+
+    arch: str = field(default_factory=lambda: os.environ.get("FLUIDSIM_ARCH", "cpu"))
+    """Taichi backend: "cpu" (default), "cuda" or "gpu". Env var FLUIDSIM_ARCH sets the default."""
+    spacing: float = 0.01815
+    """Rest distance between particles (m); FleX radius 0.033 x 0.55."""
+    kernel_radius_factor: float = 1.0 / 0.55
+    """Kernel support h divided by the spacing (h = 0.033 m at the defaults, FleX's radius)."""
+    dt: float = 0.01
+    """Inner step (s): one `World.step()`; tool poses are set once per inner step."""
+    substeps: int = 2
+    """PBF substeps per inner step; tool poses are interpolated across them."""
+    iterations: int = 4
+    """Density-constraint iterations per substep."""
+    gravity: tuple[float, float, float] = (0.0, -9.8, 0.0)
+    """Gravity (m/s^2), world frame."""
+    relaxation: float = 0.01
+    """Constraint-force-mixing epsilon as a fraction of the rest-lattice sum |grad C|^2 (no unit)."""
+    scorr_k: float = 0.001
+    """Tensile-instability term strength as a fraction of the rest-lattice lambda scale (no unit)."""
+    scorr_n: int = 4
+    """Exponent of the s_corr term (Macklin and Mueller 2013 use 4)."""
+    scorr_dq: float = 0.3
+    """Reference distance of s_corr as a fraction of h (Macklin and Mueller: 0.1-0.3)."""
+    xsph_viscosity: float = 0.01
+    """XSPH velocity smoothing c (no unit): v_i += c sum_j (v_j - v_i) W_ij / rho0."""
+    vorticity_epsilon: float = 0.01
+    """Vorticity-confinement strength (m/s): acceleration eps (N x omega) with omega in 1/s; 0 disables."""
+    cohesion: float = 0.0
+    """Optional cohesion spring rate (1/s^2) pulling neighbours toward the rest spacing; 0 disables."""
+    unilateral_density: bool = True
+    """Clamp the density constraint to C >= 0 (only push apart): no clumping at free surfaces."""
+    collision_distance_factor: float = 0.5
+    """Particles are kept this many spacings away from solid surfaces."""
+    friction: float = 0.2
+    """Fraction of the tangential velocity relative to a tool removed at contact (0..1)."""
+    restitution: float = 0.0
+    """Fraction of the normal velocity kept when a particle hits a solid (0..1)."""
+    water_density: float = 1000.0
+    """Physical density of the fluid (kg/m^3): sets particle mass = density x spacing^3."""
+    domain_lo: tuple[float, float, float] = (-0.6, 0.0, -0.6)
+    """Lower corner of the world box (m). y must be 0: the floor."""
+    domain_hi: tuple[float, float, float] = (1.4, 1.4, 0.6)
+    """Upper corner of the world box (m). No particle or ball ever leaves it."""
+    max_particles: int = 12000
+    """Capacity of the particle fields; a scene may use any count up to it (runtime value)."""
+    max_neighbors: int = 96
+    """Capacity of each particle's neighbour list (FleX used 96); overflow raises."""
+    max_tools: int = 4
+    """Capacity of the kinematic tool table."""
+    mesh_voxels: int = 72 ** 3
+    """Capacity (cells) of the voxel storage shared by all mesh SDFs."""
+
+    def __post_init__(self) -> None:
+        for name in ("spacing", "kernel_radius_factor", "dt", "water_density", "scorr_dq"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"SimConfig.{name} must be a positive finite number, got {value!r}")
+        for name in ("substeps", "iterations", "max_particles", "max_neighbors", "max_tools",
+                     "mesh_voxels", "scorr_n"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value > 0):
+                raise ValueError(f"SimConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("relaxation", "scorr_k", "xsph_viscosity", "vorticity_epsilon", "cohesion",
+                     "collision_distance_factor"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"SimConfig.{name} must be a non-negative finite number, got {value!r}")
+        for name in ("friction", "restitution"):
+            value = getattr(self, name)
+            if not (0.0 <= value <= 1.0):
+                raise ValueError(f"SimConfig.{name} must lie in [0, 1], got {value!r}")
+        if self.arch not in ("cpu", "cuda", "gpu", "vulkan", "metal"):
+            raise ValueError(f"SimConfig.arch must be one of cpu, cuda, gpu, vulkan, metal; got {self.arch!r}")
+        lo, hi = np.asarray(self.domain_lo, float), np.asarray(self.domain_hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
+            raise ValueError("SimConfig.domain_lo and domain_hi must be 3 finite numbers each")
+        if lo[1] != 0.0:
+            raise ValueError(f"SimConfig.domain_lo[1] must be 0 (the floor), got {lo[1]}")
+        if np.any(hi - lo < 4 * self.kernel_radius):
+            raise ValueError(f"SimConfig domain {tuple(lo)}..{tuple(hi)} is smaller than 4 kernel radii")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SimConfig":
+        """Build from a mapping (YAML); an unknown key raises and lists the valid ones."""
+        valid = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - valid)
+        if unknown:
+            raise ValueError(f"unknown SimConfig field(s) {unknown}; valid fields: {sorted(valid)}")
+        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+        return cls(**converted)
+
+    def replace(self, **changes) -> "SimConfig":
+        """A copy with some fields changed (same validation as the constructor)."""
+        valid = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - valid)
+        if unknown:
+            raise ValueError(f"unknown SimConfig field(s) {unknown}; valid fields: {sorted(valid)}")
+        return dataclasses.replace(self, **changes)
+
+    # --- derived quantities -------------------------------------------------------------------
+    @property
+    def kernel_radius(self) -> float:
+        """Kernel support h (m)."""
+        return self.spacing * self.kernel_radius_factor
+
+    @property
+    def substep_dt(self) -> float:
+        return self.dt / self.substeps
+
+    @property
+    def particle_mass(self) -> float:
+        """Mass of one particle (kg): a cube of fluid of side `spacing`."""
+        return self.water_density * self.spacing ** 3
+
+    @property
+    def collision_distance(self) -> float:
+        """Distance (m) particles keep from solid surfaces."""
+        return self.collision_distance_factor * self.spacing
+
+    def derived(self) -> "DerivedConstants":
+        return DerivedConstants.from_config(self)
+
+
+def poly6(r2: np.ndarray, h: float) -> np.ndarray:
+    """Poly6 kernel W(r) = 315/(64 pi h^9) (h^2 - r^2)^3 for r < h (1/m^3); numpy reference."""
+    out = np.where(r2 < h * h, (h * h - r2) ** 3, 0.0)
+    return 315.0 / (64.0 * math.pi * h ** 9) * out
+
+
+def spiky_grad_norm(r: np.ndarray, h: float) -> np.ndarray:
+    """|grad W_spiky(r)| = 45/(pi h^6) (h - r)^2 for 0 < r < h (1/m^4); numpy reference."""
+    return np.where((r > 0) & (r < h), 45.0 / (math.pi * h ** 6) * (h - r) ** 2, 0.0)
+
+
+@dataclass(frozen=True)
+class DerivedConstants:
+    """Constants that follow from the spacing and kernel radius (computed by a lattice sum).
+
+    rest_density: sum_j W(x_j) over a cubic lattice at the rest spacing, self included (1/m^3;
+        the solver works with number density, so the constraint is C = rho / rest_density - 1).
+    lattice_grad_sq: sum_k |grad_k C|^2 for a particle inside that lattice (1/m^2): the scale of
+        the PBF denominator. epsilon = relaxation x it; s_corr strength = scorr_k / it (m^2).
+    """
+
+    kernel_radius: float
+    rest_density: float
+    lattice_grad_sq: float
+    epsilon: float
+    scorr_strength: float
+    scorr_w_dq: float
+    boundary_scale: float
+
+    @classmethod
+    def from_config(cls, cfg: SimConfig) -> "DerivedConstants":
+        h, s = cfg.kernel_radius, cfg.spacing
+        n = int(math.ceil(h / s)) + 1
+        grid = np.arange(-n, n + 1) * s
+        offsets = np.stack(np.meshgrid(grid, grid, grid, indexing="ij"), -1).reshape(-1, 3)
+        r2 = np.sum(offsets ** 2, axis=1)
+        r = np.sqrt(r2)
+        rest_density = float(np.sum(poly6(r2, h)))
+        grad = spiky_grad_norm(r, h)[:, None] * np.divide(offsets, r[:, None], out=np.zeros_like(offsets),
+                                                          where=r[:, None] > 0)
+        grad_i = grad.sum(axis=0)  # ~0 by symmetry
+        lattice_grad_sq = float((np.sum(grad ** 2) + np.sum(grad_i ** 2)) / rest_density ** 2)
+        w_dq = float(poly6(np.array((cfg.scorr_dq * h) ** 2), h))
+        # Solid boundaries act as ghost fluid: lattice planes integrated analytically. Scale them
+        # so that planes at every spacing sum to the lattice rest density (consistency at walls).
+        z = np.arange(-n, n + 1) * s
+        planes = np.where(np.abs(z) < h, math.pi * 315.0 / (64.0 * math.pi * h ** 9) * (h * h - z * z) ** 4
+                          / (4.0 * s * s), 0.0)
+        boundary_scale = rest_density / float(planes.sum())
+        return cls(kernel_radius=h, rest_density=rest_density, lattice_grad_sq=lattice_grad_sq,
+                   epsilon=cfg.relaxation * lattice_grad_sq,
+                   scorr_strength=cfg.scorr_k / lattice_grad_sq, scorr_w_dq=w_dq,
+                   boundary_scale=boundary_scale)

@@ -1,0 +1,289 @@
+"""Position Based Fluids (Macklin and Mueller 2013), one kernel per stage of Algorithm 1.
+
+Per substep: `predict` (gravity, x* = x + dt v, collisions), neighbour lists (`NeighborGrid`),
+`iterations` x (`compute_lambda`, `apply_correction` with s_corr and collisions), `finalize`
+(tool friction, v = (x* - x) / dt), then `compute_vorticity` and `apply_viscosity` (XSPH, vorticity
+confinement, optional cohesion). The solver works with number density (1/m^3): C_i = rho_i/rho0 - 1.
+Particle count n is a kernel argument, never a compile-time constant. All sums run over a particle's
+own neighbour list in a fixed order, so results are bit-reproducible on one backend.
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from .ball import FloatingBall
+from .config import SimConfig
+from .neighbors import NeighborGrid
+from .sdf import ShapeTable, vec3
+
+
+@ti.data_oriented
+class PBFSolver:
+    def __init__(self, cfg: SimConfig) -> None:
+        n_max = cfg.max_particles
+        self.shapes = ShapeTable(cfg.max_tools, cfg.mesh_voxels)
+        self.ball = FloatingBall(n_max, self.shapes, cfg.domain_lo, cfg.domain_hi)
+        self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius)
+        self.x = ti.Vector.field(3, ti.f32, shape=n_max)       # positions at substep start
+        self.p = ti.Vector.field(3, ti.f32, shape=n_max)       # predicted positions (ping)
+        self.q = ti.Vector.field(3, ti.f32, shape=n_max)       # predicted positions (pong)
+        self.v = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.v_new = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.lam = ti.field(ti.f32, shape=n_max)
+        self.density = ti.field(ti.f32, shape=n_max)           # number density, last iteration
+        self.omega = ti.Vector.field(3, ti.f32, shape=n_max)
+        # Per-pair cache filled by compute_lambda: (grad W_ij, W_ij) at that iteration's positions.
+        # apply_correction reads it (same positions); the viscosity passes read the last one.
+        self.pair = ti.Vector.field(4, ti.f32, shape=(n_max, cfg.max_neighbors))
+        # Gradient of the solid-boundary density at each particle (all solids; the ball's share).
+        self.boundary_grad = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.boundary_grad_ball = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.lo = ti.Vector(list(cfg.domain_lo))
+        self.hi = ti.Vector(list(cfg.domain_hi))
+        self.capacity = n_max
+        # Runtime scalars (0-d fields): a new config changes values, never the compiled kernels.
+        self.k = {name: ti.field(ti.f32, shape=()) for name in (
+            "h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
+            "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
+            "boundary_scale")}
+        self.configure(cfg)
+
+    def configure(self, cfg: SimConfig) -> None:
+        d = cfg.derived()
+        h = d.kernel_radius
+        values = dict(h=h, rest_density=d.rest_density, epsilon=d.epsilon, scorr_k=d.scorr_strength,
+                      scorr_w_dq=d.scorr_w_dq, scorr_n=cfg.scorr_n, clearance=cfg.collision_distance,
+                      friction=cfg.friction, restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
+                      vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
+                      unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
+                      spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale)
+        for name, value in values.items():
+            self.k[name][None] = value
+
+    # --- solid boundaries as ghost fluid ------------------------------------------------------
+    @ti.func
+    def ghost_density(self, dist):
+        """Density (and its derivative along the outward normal) that a half-space of ghost fluid
+        behind a solid surface at distance `dist` gives: lattice planes at (k + 1/2) spacing behind
+        the surface, each plane integrated analytically: P(z) = pi c6 (h^2 - z^2)^4 / (4 s^2)."""
+        h = self.k["h"][None]
+        s = self.k["spacing"][None]
+        c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
+        rho, drho = 0.0, 0.0
+        for k in ti.static(range(3)):
+            z = ti.max(dist, 0.0) + (k + 0.5) * s
+            if z < h:
+                a = h * h - z * z
+                rho += 0.25 * c * a * a * a * a
+                drho += -2.0 * c * z * a * a * a
+        return rho, drho
+
+    @ti.func
+    def boundary_density(self, i, p):
+        """Ghost density at p from every tool, the ball, the floor and the box walls, with its gradient
+        (all solids, and the ball's share kept apart for the two-way coupling)."""
+        h = self.k["h"][None]
+        rho = 0.0
+        grad = vec3(0.0, 0.0, 0.0)
+        grad_ball = vec3(0.0, 0.0, 0.0)
+        for k in range(self.shapes.count[None]):
+            d = self.shapes.sdf(k, p)
+            if d < h:
+                r, dr = self.ghost_density(d)
+                rho += r
+                grad += dr * self.shapes.normal(k, p)
+        if self.ball.active[None]:
+            off = p - self.ball.center[None]
+            dist = off.norm()
+            d = dist - self.ball.radius[None]
+            if d < h and dist > 1e-9:
+                r, dr = self.ghost_density(d)
+                f, df = self.ball.curvature_factor(d)
+                rho += f * r
+                grad_ball = (f * dr + df * r) * off / dist
+                grad += grad_ball
+        for a in ti.static(range(3)):
+            d_lo, d_hi = p[a] - self.lo[a], self.hi[a] - p[a]
+            if d_lo < h:
+                r, dr = self.ghost_density(d_lo)
+                rho += r
+                grad[a] += dr
+            if d_hi < h:
+                r, dr = self.ghost_density(d_hi)
+                rho += r
+                grad[a] -= dr
+        return rho, grad, grad_ball
+
+    # --- collisions ------------------------------------------------------------------------------
+    @ti.func
+    def project(self, i, p):
+        """Push predicted position p of particle i out of every tool and the ball, into the box."""
+        clearance = self.k["clearance"][None]
+        for k in range(self.shapes.count[None]):
+            d = self.shapes.sdf(k, p)
+            if d < clearance:
+                p += (clearance - d) * self.shapes.normal(k, p)
+        dp = self.ball.contact(p, clearance)
+        p += dp
+        self.ball.push[i] += dp
+        return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
+
+    # --- the stages of one substep -----------------------------------------------------------
+    @ti.kernel
+    def predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
+        for i in range(n):
+            v = self.v[i] + dt * vec3(gx, gy, gz)
+            self.v[i] = v
+            self.p[i] = self.project(i, self.x[i] + dt * v)
+
+    @ti.kernel
+    def compute_lambda(self, n: ti.i32, pos: ti.template()):
+        """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
+        h = self.k["h"][None]
+        h2 = h * h
+        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
+        rho0 = self.k["rest_density"][None]
+        eps = self.k["epsilon"][None]
+        unilateral = self.k["unilateral"][None]
+        for i in range(n):
+            pi = pos[i]
+            rho = c6 * h2 * h2 * h2  # self contribution W(0)
+            grad_i = vec3(0.0, 0.0, 0.0)
+            sum_sq = 0.0
+            for s in range(self.grid.count[i]):
+                r = pi - pos[self.grid.ids[i, s]]
+                r2 = r.norm_sqr()
+                w = 0.0
+                g = vec3(0.0, 0.0, 0.0)
+                if r2 < h2:
+                    t = h2 - r2
+                    w = c6 * t * t * t
+                    inv_r = ti.rsqrt(ti.max(r2, 1e-18))
+                    u = h - r2 * inv_r
+                    g = (cs * u * u * inv_r) * r
+                    rho += w
+                    grad_i += g
+                    sum_sq += g.norm_sqr()
+                self.pair[i, s] = ti.Vector([g[0], g[1], g[2], w])
+            rho_b, grad_b, grad_ball = self.boundary_density(i, pi)
+            rho += rho_b
+            grad_i += grad_b  # ghosts do not move: they add to grad_i only
+            self.boundary_grad[i] = grad_b
+            self.boundary_grad_ball[i] = grad_ball
+            c = rho / rho0 - 1.0
+            if unilateral > 0.5:
+                c = ti.max(c, 0.0)
+            self.density[i] = rho
+            self.lam[i] = -c * rho0 * rho0 / (sum_sq + grad_i.norm_sqr() + eps * rho0 * rho0)
+
+    @ti.kernel
+    def apply_correction(self, n: ti.i32, src: ti.template(), dst: ti.template()):
+        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions."""
+        rho0 = self.k["rest_density"][None]
+        sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
+        sn = ti.cast(self.k["scorr_n"][None], ti.i32)
+        for i in range(n):
+            lam_i = self.lam[i]
+            dp = vec3(0.0, 0.0, 0.0)
+            for s in range(self.grid.count[i]):
+                gw = self.pair[i, s]
+                ratio = gw[3] * inv_w_dq
+                scorr = 0.0
+                if sn == 4:
+                    r2 = ratio * ratio
+                    scorr = -sk * r2 * r2
+                else:
+                    scorr = -sk * ratio ** sn
+                dp += (lam_i + self.lam[self.grid.ids[i, s]] + scorr) * ti.Vector([gw[0], gw[1], gw[2]])
+            # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
+            dp += lam_i * self.boundary_grad[i]
+            self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
+            dst[i] = self.project(i, src[i] + dp / rho0)
+
+    @ti.kernel
+    def finalize(self, n: ti.i32, pos: ti.template(), dt: ti.f32):
+        """Friction and restitution against tools, then velocities from positions; x <- x*."""
+        clearance = self.k["clearance"][None]
+        band = clearance + 0.25 * self.k["spacing"][None]
+        mu, e = self.k["friction"][None], self.k["restitution"][None]
+        for i in range(n):
+            p = pos[i]
+            x = self.x[i]
+            for k in range(self.shapes.count[None]):
+                if self.shapes.sdf(k, p) < band:
+                    nrm = self.shapes.normal(k, p)
+                    tool_disp = self.shapes.displacement(k, p)
+                    rel = (p - x) - tool_disp
+                    rel_n = rel.dot(nrm)
+                    rel_t = rel - rel_n * nrm
+                    if rel_n < 0:
+                        rel_n = -e * rel_n
+                    p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
+            self.v[i] = (p - x) / dt
+            self.x[i] = p
+
+    @ti.kernel
+    def compute_vorticity(self, n: ti.i32):
+        """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), from the last pair cache."""
+        rho0 = self.k["rest_density"][None]
+        for i in range(n):
+            w = vec3(0.0, 0.0, 0.0)
+            for s in range(self.grid.count[i]):
+                gw = self.pair[i, s]
+                # grad_{p_j} W_ij = -grad W(r_ij), and the cache holds grad W(r_ij)
+                w -= (self.v[self.grid.ids[i, s]] - self.v[i]).cross(ti.Vector([gw[0], gw[1], gw[2]]))
+            self.omega[i] = w / rho0
+
+    @ti.kernel
+    def apply_viscosity(self, n: ti.i32, dt: ti.f32):
+        """XSPH viscosity, vorticity confinement and optional cohesion into v_new, then v <- v_new.
+
+        Pair weights come from the last density iteration (positions one correction earlier).
+        """
+        rho0 = self.k["rest_density"][None]
+        c_visc, eps_vort = self.k["xsph"][None], self.k["vorticity"][None]
+        coh, spacing, h = self.k["cohesion"][None], self.k["spacing"][None], self.k["h"][None]
+        for i in range(n):
+            vi = self.v[i]
+            dv = vec3(0.0, 0.0, 0.0)
+            eta = vec3(0.0, 0.0, 0.0)
+            pull = vec3(0.0, 0.0, 0.0)
+            for s in range(self.grid.count[i]):
+                j = self.grid.ids[i, s]
+                gw = self.pair[i, s]
+                w = gw[3] / rho0
+                dv += (self.v[j] - vi) * w
+                if eps_vort > 0:
+                    eta += self.omega[j].norm() * ti.Vector([gw[0], gw[1], gw[2]])
+                if coh > 0:
+                    r = self.x[i] - self.x[j]
+                    dist = r.norm()
+                    if dist > 1e-9:
+                        pull -= (dist - spacing) / h * (r / dist) * w
+            vi += c_visc * dv + dt * coh * pull
+            if eps_vort > 0 and eta.norm() > 1e-12:
+                vi += dt * eps_vort * (eta / eta.norm()).cross(self.omega[i])
+            self.v_new[i] = vi
+        for i in range(n):
+            self.v[i] = self.v_new[i]
+
+    # --- one substep, host side --------------------------------------------------------------
+    def substep(self, n: int, cfg: SimConfig) -> None:
+        dt = cfg.substep_dt
+        g = cfg.gravity
+        self.ball.predict(dt, *g)
+        self.predict(n, dt, *g)
+        self.grid.build(self.p, n, cfg.kernel_radius)
+        src, dst = self.p, self.q
+        for _ in range(cfg.iterations):
+            self.compute_lambda(n, src)
+            self.apply_correction(n, src, dst)
+            src, dst = dst, src
+        self.ball.apply_fluid_impulse(n, cfg.particle_mass, dt)
+        self.finalize(n, src, dt)
+        if cfg.xsph_viscosity > 0 or cfg.vorticity_epsilon > 0 or cfg.cohesion > 0:
+            if cfg.vorticity_epsilon > 0:
+                self.compute_vorticity(n)
+            self.apply_viscosity(n, dt)

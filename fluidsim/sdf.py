@@ -1,0 +1,183 @@
+"""The Taichi side of the shapes: a fixed-capacity table of posed SDF tools, shared by the
+solver (collisions) and the renderer (sphere tracing), so both see the same geometry.
+
+Per tool k the table holds its kind and parameters (see `fluidsim.shapes`), and two poses: the
+current one (end of the running substep) and the previous one (start of it), from which the
+tool's displacement at any point follows. Mesh SDFs live in one flat voxel array.
+Distances in metres, negative inside solids, world frame unless a name says local.
+"""
+
+import numpy as np
+import taichi as ti
+
+from .shapes import KIND_BOX, KIND_CONTAINER, KIND_MESH, KIND_SPHERE, MeshSDF, Shape
+
+vec3 = ti.types.vector(3, ti.f32)
+BIG = 1e6
+
+
+@ti.func
+def sd_box(q, half):
+    """Exact signed distance of local point q to an origin-centred box of half extents `half`."""
+    d = ti.abs(q) - half
+    return ti.max(d, 0.0).norm() + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
+
+
+@ti.data_oriented
+class ShapeTable:
+    """Fixed-capacity table of kinematic SDF tools (capacity `max_tools`, voxels `mesh_voxels`)."""
+
+    def __init__(self, max_tools: int, mesh_voxels: int) -> None:
+        self.max_tools = max_tools
+        self.mesh_voxels = mesh_voxels
+        self.count = ti.field(ti.i32, shape=())
+        self.kind = ti.field(ti.i32, shape=max_tools)
+        self.prm = ti.Vector.field(8, ti.f32, shape=max_tools)
+        self.mesh_offset = ti.field(ti.i32, shape=max_tools)
+        self.mesh_dims = ti.Vector.field(3, ti.i32, shape=max_tools)
+        self.rot = ti.Matrix.field(3, 3, ti.f32, shape=max_tools)
+        self.pos = ti.Vector.field(3, ti.f32, shape=max_tools)
+        self.rot_prev = ti.Matrix.field(3, 3, ti.f32, shape=max_tools)
+        self.pos_prev = ti.Vector.field(3, ti.f32, shape=max_tools)
+        self.voxels = ti.field(ti.f32, shape=mesh_voxels)
+        self._voxels_used = 0
+        self._mesh_slots: dict[int, int] = {}  # id(MeshSDF) -> offset, so a reused mesh uploads once
+
+    # --- host side --------------------------------------------------------------------------
+    def clear(self) -> None:
+        self.count[None] = 0
+
+    def load(self, shapes: list[Shape]) -> None:
+        """Upload kinds, parameters and mesh voxels of `shapes` (poses are set separately)."""
+        if len(shapes) > self.max_tools:
+            raise ValueError(f"{len(shapes)} tools exceed SimConfig.max_tools={self.max_tools}")
+        kinds = np.zeros(self.max_tools, np.int32)
+        prm = np.zeros((self.max_tools, 8), np.float32)
+        offsets = np.zeros(self.max_tools, np.int32)
+        dims = np.zeros((self.max_tools, 3), np.int32)
+        for k, shape in enumerate(shapes):
+            kinds[k] = shape.kind
+            prm[k] = shape.params()
+            if isinstance(shape, MeshSDF):
+                offsets[k] = self._upload_mesh(shape)
+                dims[k] = shape.dims
+        self.kind.from_numpy(kinds)
+        self.prm.from_numpy(prm)
+        self.mesh_offset.from_numpy(offsets)
+        self.mesh_dims.from_numpy(dims)
+        self.count[None] = len(shapes)
+
+    def _upload_mesh(self, mesh: MeshSDF) -> int:
+        if id(mesh) in self._mesh_slots:
+            return self._mesh_slots[id(mesh)]
+        size = int(np.prod(mesh.dims))
+        if self._voxels_used + size > self.mesh_voxels:
+            # Storage is full of earlier meshes: start over (meshes still in use are re-uploaded
+            # by the caller's `load`, which walks every current shape).
+            self._voxels_used, self._mesh_slots = 0, {}
+            if size > self.mesh_voxels:
+                raise ValueError(f"MeshSDF {mesh.name!r} needs {size} voxels, more than "
+                                 f"SimConfig.mesh_voxels={self.mesh_voxels}; raise it or coarsen the mesh")
+        offset = self._voxels_used
+        full = self.voxels.to_numpy()
+        full[offset:offset + size] = mesh.values.reshape(-1)
+        self.voxels.from_numpy(full)
+        self._voxels_used += size
+        self._mesh_slots[id(mesh)] = offset
+        return offset
+
+    def set_poses(self, poses_prev: np.ndarray, poses_cur: np.ndarray) -> None:
+        """Poses (K, 4, 4) at the start and end of the coming substep, K = number of tools."""
+        both = np.zeros((2, self.max_tools, 4, 4), np.float32)
+        both[:] = np.eye(4, dtype=np.float32)
+        k = len(poses_cur)
+        both[0, :k], both[1, :k] = poses_prev, poses_cur
+        self._upload_poses(both)
+
+    @ti.kernel
+    def _upload_poses(self, both: ti.types.ndarray(dtype=ti.f32, ndim=4)):
+        for k in range(self.max_tools):
+            for a, b in ti.static(ti.ndrange(3, 3)):
+                self.rot_prev[k][a, b] = both[0, k, a, b]
+                self.rot[k][a, b] = both[1, k, a, b]
+            for a in ti.static(range(3)):
+                self.pos_prev[k][a] = both[0, k, a, 3]
+                self.pos[k][a] = both[1, k, a, 3]
+
+    @ti.kernel
+    def eval_sdf(self, k: ti.i32, points: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                 out: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        """Signed distance of each world point (M, 3) to tool k, as the solver sees it."""
+        for m in range(points.shape[0]):
+            out[m] = self.sdf(k, vec3(points[m, 0], points[m, 1], points[m, 2]))
+
+    # --- device side ------------------------------------------------------------------------
+    @ti.func
+    def local_sdf(self, k, q):
+        """Signed distance of local point q to tool k (metres)."""
+        kind = self.kind[k]
+        prm = self.prm[k]
+        d = BIG
+        if kind == KIND_CONTAINER:
+            hx, hz, height, wall = prm[0], prm[1], prm[2], prm[3]
+            outer = sd_box(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
+            big = height + 1.0
+            cavity = sd_box(q - vec3(0.0, wall + 0.5 * big, 0.0), vec3(hx, 0.5 * big, hz))
+            d = ti.max(outer, -cavity)
+        elif kind == KIND_BOX:
+            d = sd_box(q, vec3(prm[0], prm[1], prm[2]))
+        elif kind == KIND_SPHERE:
+            d = q.norm() - prm[0]
+        elif kind == KIND_MESH:
+            d = self.mesh_sdf(k, q)
+        return d
+
+    @ti.func
+    def mesh_sdf(self, k, q):
+        origin = vec3(self.prm[k][0], self.prm[k][1], self.prm[k][2])
+        voxel = self.prm[k][3]
+        dims = self.mesh_dims[k]
+        g = (q - origin) / voxel
+        hi = ti.cast(dims, ti.f32) - 1.0 - 1e-4
+        gc = ti.max(ti.min(g, hi), 0.0)
+        i0 = ti.cast(ti.floor(gc), ti.i32)
+        f = gc - ti.cast(i0, ti.f32)
+        base = self.mesh_offset[k]
+        sy, sx = dims[2], dims[1] * dims[2]
+        val = 0.0
+        for c in ti.static(range(8)):
+            dx, dy, dz = c >> 2 & 1, c >> 1 & 1, c & 1
+            w = ((f[0] if dx else 1.0 - f[0]) * (f[1] if dy else 1.0 - f[1]) * (f[2] if dz else 1.0 - f[2]))
+            idx = base + (i0[0] + dx) * sx + (i0[1] + dy) * sy + (i0[2] + dz)
+            val += w * self.voxels[idx]
+        return val + ((g - gc) * voxel).norm()
+
+    @ti.func
+    def to_local(self, k, p):
+        return self.rot[k].transpose() @ (p - self.pos[k])
+
+    @ti.func
+    def sdf(self, k, p):
+        """Signed distance of world point p to tool k at its current pose."""
+        return self.local_sdf(k, self.to_local(k, p))
+
+    @ti.func
+    def normal(self, k, p):
+        """Outward unit normal (world frame) at world point p: the SDF's central-difference gradient."""
+        q = self.to_local(k, p)
+        eps = 1e-4
+        if self.kind[k] == KIND_MESH:
+            eps = 0.5 * self.prm[k][3]
+        g = vec3(0.0, 0.0, 0.0)
+        for a in ti.static(range(3)):
+            e = vec3(0.0, 0.0, 0.0)
+            e[a] = eps
+            g[a] = self.local_sdf(k, q + e) - self.local_sdf(k, q - e)
+        n_local = g / ti.max(g.norm(), 1e-12)
+        return self.rot[k] @ n_local
+
+    @ti.func
+    def displacement(self, k, p):
+        """How far the material point of tool k now at world p moved during this substep."""
+        q = self.to_local(k, p)
+        return p - (self.rot_prev[k] @ q + self.pos_prev[k])

@@ -1,0 +1,112 @@
+"""Rigid transforms in numpy: rotation vectors, 4x4 poses, SE(3) deltas about a pivot.
+
+Conventions: a pose is T_world_local (4x4, float64); a rotation vector is axis * angle (rad).
+A delta (t, r) about a pivot p moves a point q to exp(r) (q - p) + p + t (world frame).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotvec_to_matrix(rotvec) -> np.ndarray:
+    """Rodrigues' formula: (3,) rotation vector -> (3, 3) rotation matrix."""
+    r = np.asarray(rotvec, dtype=np.float64).reshape(3)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        k = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+        return np.eye(3) + k
+    axis = r / angle
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def matrix_to_rotvec(rotation) -> np.ndarray:
+    """(3, 3) rotation matrix -> (3,) rotation vector, stable near 0 and pi."""
+    m = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+    cos = np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)
+    angle = float(np.arccos(cos))
+    vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * vee
+    if np.pi - angle < 1e-4:
+        # Near pi: axis from the symmetric part, sign from the antisymmetric part.
+        b = (m + np.eye(3)) / 2.0
+        axis = np.sqrt(np.clip(np.diag(b), 0.0, None))
+        i = int(np.argmax(axis))
+        axis = b[i] / axis[i]
+        axis /= np.linalg.norm(axis)
+        if np.dot(axis, vee) < 0:
+            axis = -axis
+        return axis * angle
+    return vee * (angle / (2.0 * np.sin(angle)))
+
+
+def make_pose(rotation=None, position=None) -> np.ndarray:
+    """4x4 pose from a rotation (3x3 matrix or (3,) rotation vector) and a position (3,)."""
+    pose = np.eye(4)
+    if rotation is not None:
+        rot = np.asarray(rotation, dtype=np.float64)
+        pose[:3, :3] = rotvec_to_matrix(rot) if rot.shape == (3,) else rot.reshape(3, 3)
+    if position is not None:
+        pose[:3, 3] = np.asarray(position, dtype=np.float64).reshape(3)
+    return pose
+
+
+def check_pose(pose, what: str = "pose") -> np.ndarray:
+    """Validate a 4x4 rigid pose (finite, orthonormal rotation, det +1); return it as float64."""
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (4, 4):
+        raise ValueError(f"{what} must be a 4x4 matrix, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{what} contains NaN or infinite values")
+    rot = p[:3, :3]
+    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+        raise ValueError(f"{what} has a rotation block that is not a proper rotation")
+    if not np.allclose(p[3], [0, 0, 0, 1]):
+        raise ValueError(f"{what} last row must be [0, 0, 0, 1]")
+    return p
+
+
+def apply_delta(pose, pivot_local, delta) -> np.ndarray:
+    """Apply an SE(3) delta [tx, ty, tz, rx, ry, rz] (world frame, about the pivot) to a pose.
+
+    pivot_local: the pivot in the tool's own frame. Returns the new 4x4 pose.
+    """
+    pose = np.asarray(pose, dtype=np.float64)
+    d = np.asarray(delta, dtype=np.float64).reshape(6)
+    rot = rotvec_to_matrix(d[3:])
+    pivot_world = pose[:3, :3] @ np.asarray(pivot_local, float) + pose[:3, 3]
+    new = np.eye(4)
+    new[:3, :3] = rot @ pose[:3, :3]
+    new_pivot = pivot_world + d[:3]
+    new[:3, 3] = new_pivot - new[:3, :3] @ np.asarray(pivot_local, float)
+    return new
+
+
+def delta_between(pose_a, pose_b, pivot_local) -> np.ndarray:
+    """The delta [t, r] about the pivot that takes pose_a to pose_b (inverse of `apply_delta`)."""
+    pose_a, pose_b = np.asarray(pose_a, float), np.asarray(pose_b, float)
+    pl = np.asarray(pivot_local, float)
+    t = (pose_b[:3, :3] @ pl + pose_b[:3, 3]) - (pose_a[:3, :3] @ pl + pose_a[:3, 3])
+    r = matrix_to_rotvec(pose_b[:3, :3] @ pose_a[:3, :3].T)
+    return np.concatenate([t, r])
+
+
+def interpolate_pose(pose_a, pose_b, alpha: float, pivot_local=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Pose a fraction alpha of the way from a to b: the pivot moves on a straight line and the
+    rotation about it follows the geodesic (the motion a constant delta about the pivot makes)."""
+    return apply_delta(pose_a, pivot_local, alpha * delta_between(pose_a, pose_b, pivot_local))
+
+
+def invert_pose(pose) -> np.ndarray:
+    pose = np.asarray(pose, float)
+    inv = np.eye(4)
+    inv[:3, :3] = pose[:3, :3].T
+    inv[:3, 3] = -pose[:3, :3].T @ pose[:3, 3]
+    return inv
+
+
+def transform_points(pose, points) -> np.ndarray:
+    """Apply a 4x4 pose to (N, 3) points."""
+    pose = np.asarray(pose, float)
+    return np.asarray(points, float) @ pose[:3, :3].T + pose[:3, 3]

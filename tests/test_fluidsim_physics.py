@@ -1,0 +1,178 @@
+"""Physics of the PBF simulator: mass, incompressibility, leakage, buoyancy, determinism."""
+import math
+
+import numpy as np
+import pytest
+
+from fluidsim import BoxContainer, World, make_pose
+from fluidsim.transforms import apply_delta, transform_points, invert_pose
+
+
+def settled_tank(world, inner=0.16, layers=12, steps=150, ball=None):
+    """Water on a lattice in an open box (wall 0.02 m), settled for `steps` inner steps."""
+    world.clear()
+    s = world.cfg.spacing
+    tank = BoxContainer(inner, inner, 0.35, 0.02)
+    world.add_tool(tank, make_pose())
+    half = inner / 2
+    n = world.add_fluid_block((-half, 0.02, -half), (half, 0.02 + layers * s + 1e-6, half))
+    if ball is not None:
+        world.add_ball(*ball)
+    for _ in range(steps):
+        world.step()
+    return tank, n
+
+
+def test_mass_containment_and_domain(world):
+    """Water poured from a moving, tilting cup into another: the particle count never changes, no
+    NaN, no particle inside a solid beyond 0.2 spacing (the projection holds particles at 0.5
+    spacing outside every surface after each iteration; the final friction step moves them by a
+    fraction of a substep's motion), none outside the world box."""
+    world.clear()
+    s = world.cfg.spacing
+    cup = BoxContainer(0.1, 0.1, 0.22, 0.02)
+    target = BoxContainer(0.16, 0.16, 0.18, 0.02)
+    i_cup = world.add_tool(cup, make_pose(position=(0.0, 0.25, 0.0)))
+    world.add_tool(target, make_pose(position=(0.25, 0.0, 0.0)))
+    n0 = world.add_fluid_block((-0.05, 0.27, -0.05), (0.05, 0.40, 0.05))
+    pose = world.tool_pose(i_cup)
+    for step in range(160):
+        delta = np.zeros(6)
+        if step >= 20:
+            delta[0] = 0.001 if step < 80 else 0.0   # move toward the target
+            delta[5] = -0.015 if step < 120 else 0.0  # tilt the mouth toward +x
+        pose = apply_delta(pose, cup.pivot_local, delta)
+        world.set_tool_pose(i_cup, pose)
+        world.step()
+    x = world.particle_positions()
+    assert world.num_particles == n0 == len(x)
+    assert np.all(np.isfinite(x))
+    lo, hi = np.array(world.cfg.domain_lo), np.array(world.cfg.domain_hi)
+    assert np.all(x >= lo) and np.all(x <= hi)
+    for i, shape in enumerate(world.tools):
+        local = transform_points(invert_pose(world.tool_pose(i)), x)
+        assert shape.sdf(local).min() > -0.2 * s, f"a particle is inside tool {i}"
+    # Something was actually poured: some water left the cup.
+    assert world.particles_inside(i_cup).sum() < n0
+
+
+def test_incompressibility_and_flat_surface(world):
+    """Water settled in a box: mean density of the interior (particles at least h from every
+    wall and from the surface) within 1.5% of rest density (the issue's bound; 4 iterations leave a
+    small residual compression), and a free surface flat within 2 spacings (max - min of the
+    highest particle in each spacing-sized column)."""
+    s = world.cfg.spacing
+    h = world.cfg.kernel_radius
+    _, n = settled_tank(world, inner=0.16, layers=12, steps=200)
+    x = world.particle_positions()
+    rho = world.particle_densities()
+    top = x[:, 1].max()
+    interior = ((np.abs(x[:, 0]) < 0.08 - h) & (np.abs(x[:, 2]) < 0.08 - h)
+                & (x[:, 1] > 0.02 + h) & (x[:, 1] < top - h))
+    assert interior.sum() > 50
+    assert abs(rho[interior].mean() - 1.0) < 0.015, rho[interior].mean()
+    assert np.abs(world.particle_velocities()).max() < 0.2  # at rest, not merely momentarily dense
+    cols = {}
+    for key, y in zip(map(tuple, np.floor(x[:, [0, 2]] / s).astype(int)), x[:, 1]):
+        cols[key] = max(cols.get(key, -1.0), y)
+    heights = np.array(list(cols.values()))
+    assert heights.max() - heights.min() < 2 * s, (heights.min(), heights.max())
+
+
+def test_no_leak_when_shaken_at_action_bounds(world):
+    """A full cup moved at PourWater's bounds (0.01 m and 0.015 rad per inner step) for 100 env
+    steps of 8 inner steps, tilted at most 0.24 rad so it never pours: no particle crosses a wall.
+    A particle counts as crossed when it is outside the cup's inner column (local |x|, |z| >
+    inner/2 + 0.1 spacing, or below the inner floor by 0.1 spacing; the projection keeps particles
+    0.5 spacing inside) without having gone over the rim first: 1 m/s reversals slosh water up to
+    v^2/2g ~ 0.2 m, and water thrown over the rim is spilled, not leaked."""
+    world.clear()
+    s = world.cfg.spacing
+    cup = BoxContainer(0.14, 0.14, 0.40, 0.025)
+    i = world.add_tool(cup, make_pose(position=(0.4, 0.05, 0.0)))
+    n = world.add_fluid_block((0.33, 0.075, -0.07), (0.47, 0.075 + 8 * s + 1e-6, 0.07))
+    for _ in range(60):  # settle
+        world.step()
+    pose = world.tool_pose(i)
+    went_over_rim = np.zeros(n, bool)
+    leaked = np.zeros(n, bool)
+    for env_step in range(100):
+        sign = 1.0 if (env_step // 4) % 2 == 0 else -1.0
+        tilt = 0.015 if (env_step // 2) % 4 in (0, 3) else -0.015
+        delta = np.array([0.01 * sign, 0.01 * (1 if env_step % 2 == 0 else -1), 0.0, 0.0, 0.0, tilt])
+        for _ in range(8):
+            pose = apply_delta(pose, cup.pivot_local, delta)
+            world.set_tool_pose(i, pose)
+            world.step()
+            local = transform_points(invert_pose(pose), world.particle_positions())
+            went_over_rim |= local[:, 1] > cup.height - 0.5 * s
+            outside = ((np.abs(local[:, 0]) > cup.inner_x / 2 + 0.1 * s)
+                       | (np.abs(local[:, 2]) > cup.inner_z / 2 + 0.1 * s) | (local[:, 1] < cup.wall - 0.1 * s))
+            leaked |= outside & ~went_over_rim
+    assert not leaked.any(), f"{leaked.sum()} particles crossed a wall"
+    assert world.num_particles == n
+    assert went_over_rim.sum() < n / 2  # the cup kept most of its water
+
+
+def _submerged_fraction(world, n, center, radius, tank_inner, floor):
+    """Submerged volume fraction against the level the water's volume fills: N particles at the
+    measured mean density (each of volume 1/rest_density) spread over the tank's inner area, plus
+    the ball's submerged volume (solved by fixed point)."""
+    rho = float(world.particle_densities().mean())
+    water_volume = n / (world.derived.rest_density * rho)
+    area = tank_inner ** 2
+    level = floor + water_volume / area
+    for _ in range(50):
+        d = float(np.clip(level - (center[1] - radius), 0, 2 * radius))
+        sub = math.pi * d * d * (3 * radius - d) / 3
+        level = floor + (water_volume + sub) / area
+    return sub / (4.0 / 3.0 * math.pi * radius ** 3)
+
+
+@pytest.mark.parametrize("ratio", [0.3, 0.5, 0.8])
+def test_ball_floats_at_archimedes_depth(world, ratio):
+    """A ball (radius 0.03 m) of density ratio rho comes to rest with a submerged volume fraction
+    within 0.1 of rho (the issue's bound; the fluid's surface is only defined to about a particle
+    spacing, which is 0.3 of this ball's diameter)."""
+    radius = 0.03
+    _, n = settled_tank(world, inner=0.25, layers=7, steps=0, ball=(radius, ratio, (0.0, 0.22, 0.0)))
+    for _ in range(300):
+        world.step()
+    fracs = []
+    for _ in range(10):
+        for _ in range(10):
+            world.step()
+        fracs.append(_submerged_fraction(world, n, world.ball_position(), radius, 0.25, 0.02))
+    assert abs(np.mean(world.ball_velocity())) < 0.05
+    assert abs(np.mean(fracs) - ratio) < 0.1, (ratio, np.mean(fracs))
+
+
+def test_heavy_ball_sinks(world):
+    """A ball of density ratio 2 ends on the tank floor (within 0.1 spacing of touching)."""
+    radius = 0.03
+    settled_tank(world, inner=0.25, layers=7, steps=0, ball=(radius, 2.0, (0.0, 0.22, 0.0)))
+    for _ in range(250):
+        world.step()
+    assert world.ball_position()[1] - radius - 0.02 < 0.1 * world.cfg.spacing
+
+
+def _scripted_run(world, steps=60):
+    world.clear()
+    cup = BoxContainer(0.1, 0.1, 0.25, 0.02)
+    i = world.add_tool(cup, make_pose(position=(0.0, 0.0, 0.0)))
+    world.add_fluid_block((-0.05, 0.02, -0.05), (0.05, 0.15, 0.05), jitter=0.1, rng=np.random.default_rng(7))
+    world.add_ball(0.025, 0.5, (0.0, 0.2, 0.0))
+    pose = world.tool_pose(i)
+    for step in range(steps):
+        pose = apply_delta(pose, cup.pivot_local, [0.002, 0.001, 0.0, 0.0, 0.0, -0.004])
+        world.set_tool_pose(i, pose)
+        world.step()
+    return world.particle_positions().copy(), world.particle_velocities().copy(), world.ball_position()
+
+
+def test_determinism_bit_identical(world):
+    """Two runs of one scene (moving cup, water, ball) are bit-identical on the CPU."""
+    a = _scripted_run(world)
+    b = _scripted_run(world)
+    for u, v in zip(a, b):
+        assert np.array_equal(u, v)
