@@ -77,9 +77,8 @@ class FloatingBall:
         v = self.velocity[None]
         rad = self.radius[None]
         for k in range(self.shapes.count[None]):
-            d = self.shapes.sdf(k, c)
+            d, n = self.shapes.sdf_normal(k, c)
             if d < rad:
-                n = self.shapes.normal(k, c)
                 c += (rad - d) * n
                 v_tool = self.shapes.displacement(k, c) / dt
                 vn = (v - v_tool).dot(n)
@@ -113,8 +112,7 @@ class FloatingBall:
                 self.push[i] = vec3(0.0, 0.0, 0.0)
             dv = -particle_mass * total / (dt * self.mass[None])
             self.velocity[None] += dv
-            self.center[None] += dv * dt
-            self.resolve_solids(dt)
+            self.center[None] += dv * dt  # solids are resolved in the next `predict`
 
 
 def curvature_table(radius: float, h: float, size: int) -> np.ndarray:

@@ -33,6 +33,8 @@ class Camera:
     """Pinhole camera at `position` looking at `look_at` (world, m), `up` the world up (y).
 
     fov_y_deg: vertical field of view (degrees, 0 < fov < 180). width, height: pixels (>= 1).
+    up fixes the roll: the image's up direction is `up` projected onto the image plane. A camera
+    looking straight down must pass another up, e.g. up=(0, 0, -1) (image top toward -z).
     Built either directly or by `Camera.from_angles` (FleX/SoftGym yaw and pitch).
     """
 

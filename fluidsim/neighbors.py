@@ -42,10 +42,11 @@ class NeighborGrid:
 
     @ti.kernel
     def build(self, pos: ti.template(), n: ti.i32, h: ti.f32):
+        """Neighbour lists for positions pos[0, :n] (a 2-row field: the solver's prediction buffers)."""
         for c in self.cell_count:
             self.cell_count[c] = 0
         for i in range(n):
-            cell = self.cell_index(self.cell_coord(pos[i]))
+            cell = self.cell_index(self.cell_coord(pos[0, i]))
             self.cell_of[i] = cell
             ti.atomic_add(self.cell_count[cell], 1)
         ti.loop_config(serialize=True)
@@ -59,11 +60,11 @@ class NeighborGrid:
             cell = self.cell_of[i]
             slot = self.cell_start[cell] + self.cell_count[cell]
             self.sorted_ids[slot] = i
-            self.sorted_pos[slot] = pos[i]
+            self.sorted_pos[slot] = pos[0, i]
             self.cell_count[cell] += 1
         h2 = h * h
         for i in range(n):
-            p = pos[i]
+            p = pos[0, i]
             c0 = self.cell_coord(p)
             z_lo, z_hi = ti.max(c0[2] - 1, 0), ti.min(c0[2] + 1, self.grid_dims[2] - 1)
             k = 0

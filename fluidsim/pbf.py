@@ -27,8 +27,9 @@ class PBFSolver:
         self.ball = FloatingBall(n_max, self.shapes, cfg.domain_lo, cfg.domain_hi)
         self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius)
         self.x = ti.Vector.field(3, ti.f32, shape=n_max)       # positions at substep start
-        self.p = ti.Vector.field(3, ti.f32, shape=n_max)       # predicted positions (ping)
-        self.q = ti.Vector.field(3, ti.f32, shape=n_max)       # predicted positions (pong)
+        # Predicted positions, two buffers (row 0 and 1) swapped between solver iterations by a
+        # runtime index, so each stage compiles once.
+        self.pred = ti.Vector.field(3, ti.f32, shape=(2, n_max))
         self.v = ti.Vector.field(3, ti.f32, shape=n_max)
         self.v_new = ti.Vector.field(3, ti.f32, shape=n_max)
         self.lam = ti.field(ti.f32, shape=n_max)
@@ -89,11 +90,11 @@ class PBFSolver:
         grad = vec3(0.0, 0.0, 0.0)
         grad_ball = vec3(0.0, 0.0, 0.0)
         for k in range(self.shapes.count[None]):
-            d = self.shapes.sdf(k, p)
+            d, nrm = self.shapes.sdf_normal(k, p)
             if d < h:
                 r, dr = self.ghost_density(d)
                 rho += r
-                grad += dr * self.shapes.normal(k, p)
+                grad += dr * nrm
         if self.ball.active[None]:
             off = p - self.ball.center[None]
             dist = off.norm()
@@ -122,9 +123,9 @@ class PBFSolver:
         """Push predicted position p of particle i out of every tool and the ball, into the box."""
         clearance = self.k["clearance"][None]
         for k in range(self.shapes.count[None]):
-            d = self.shapes.sdf(k, p)
+            d, nrm = self.shapes.sdf_normal(k, p)
             if d < clearance:
-                p += (clearance - d) * self.shapes.normal(k, p)
+                p += (clearance - d) * nrm
         dp = self.ball.contact(p, clearance)
         p += dp
         self.ball.push[i] += dp
@@ -136,10 +137,10 @@ class PBFSolver:
         for i in range(n):
             v = self.v[i] + dt * vec3(gx, gy, gz)
             self.v[i] = v
-            self.p[i] = self.project(i, self.x[i] + dt * v)
+            self.pred[0, i] = self.project(i, self.x[i] + dt * v)
 
     @ti.kernel
-    def compute_lambda(self, n: ti.i32, pos: ti.template()):
+    def compute_lambda(self, n: ti.i32, src: ti.i32):
         """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
         h = self.k["h"][None]
         h2 = h * h
@@ -148,12 +149,12 @@ class PBFSolver:
         eps = self.k["epsilon"][None]
         unilateral = self.k["unilateral"][None]
         for i in range(n):
-            pi = pos[i]
+            pi = self.pred[src, i]
             rho = c6 * h2 * h2 * h2  # self contribution W(0)
             grad_i = vec3(0.0, 0.0, 0.0)
             sum_sq = 0.0
             for s in range(self.grid.count[i]):
-                r = pi - pos[self.grid.ids[i, s]]
+                r = pi - self.pred[src, self.grid.ids[i, s]]
                 r2 = r.norm_sqr()
                 w = 0.0
                 g = vec3(0.0, 0.0, 0.0)
@@ -179,7 +180,7 @@ class PBFSolver:
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + grad_i.norm_sqr() + eps * rho0 * rho0)
 
     @ti.kernel
-    def apply_correction(self, n: ti.i32, src: ti.template(), dst: ti.template()):
+    def apply_correction(self, n: ti.i32, src: ti.i32):
         """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions."""
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
@@ -200,20 +201,20 @@ class PBFSolver:
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
             self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
-            dst[i] = self.project(i, src[i] + dp / rho0)
+            self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0)
 
     @ti.kernel
-    def finalize(self, n: ti.i32, pos: ti.template(), dt: ti.f32):
+    def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
         """Friction and restitution against tools, then velocities from positions; x <- x*."""
         clearance = self.k["clearance"][None]
         band = clearance + 0.25 * self.k["spacing"][None]
         mu, e = self.k["friction"][None], self.k["restitution"][None]
         for i in range(n):
-            p = pos[i]
+            p = self.pred[src, i]
             x = self.x[i]
             for k in range(self.shapes.count[None]):
-                if self.shapes.sdf(k, p) < band:
-                    nrm = self.shapes.normal(k, p)
+                d, nrm = self.shapes.sdf_normal(k, p)
+                if d < band:
                     tool_disp = self.shapes.displacement(k, p)
                     rel = (p - x) - tool_disp
                     rel_n = rel.dot(nrm)
@@ -275,12 +276,12 @@ class PBFSolver:
         g = cfg.gravity
         self.ball.predict(dt, *g)
         self.predict(n, dt, *g)
-        self.grid.build(self.p, n, cfg.kernel_radius)
-        src, dst = self.p, self.q
+        self.grid.build(self.pred, n, cfg.kernel_radius)
+        src = 0
         for _ in range(cfg.iterations):
             self.compute_lambda(n, src)
-            self.apply_correction(n, src, dst)
-            src, dst = dst, src
+            self.apply_correction(n, src)
+            src = 1 - src
         self.ball.apply_fluid_impulse(n, cfg.particle_mass, dt)
         self.finalize(n, src, dt)
         if cfg.xsph_viscosity > 0 or cfg.vorticity_epsilon > 0 or cfg.cohesion > 0:

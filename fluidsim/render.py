@@ -63,6 +63,15 @@ class Frame:
     rgb: np.ndarray | None
     camera: Camera
 
+    @property
+    def sees_nothing(self) -> bool:
+        """True when every pixel is background (the camera points away from the scene)."""
+        return not np.any(self.ids != ID_BACKGROUND)
+
+    def pixel_count(self, object_id: int) -> int:
+        """How many pixels show `object_id`."""
+        return int(np.count_nonzero(self.ids == object_id))
+
 
 @ti.data_oriented
 class Renderer:

@@ -23,6 +23,27 @@ def sd_box(q, half):
     return ti.max(d, 0.0).norm() + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
 
 
+@ti.func
+def box_sdf_grad(q, half):
+    """sd_box and its gradient with respect to q (unit length; the face normal inside)."""
+    d = ti.abs(q) - half
+    sign = ti.select(q >= 0, 1.0, -1.0)
+    outside = ti.max(d, 0.0)
+    out_norm = outside.norm()
+    dist = out_norm + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
+    g = vec3(0.0, 0.0, 0.0)
+    if out_norm > 0:
+        g = sign * outside / out_norm
+    else:
+        axis = 0
+        if d[1] > d[axis]:
+            axis = 1
+        if d[2] > d[axis]:
+            axis = 2
+        g[axis] = sign[axis]
+    return dist, g
+
+
 @ti.data_oriented
 class ShapeTable:
     """Fixed-capacity table of kinematic SDF tools (capacity `max_tools`, voxels `mesh_voxels`)."""
@@ -113,27 +134,40 @@ class ShapeTable:
 
     # --- device side ------------------------------------------------------------------------
     @ti.func
-    def local_sdf(self, k, q):
-        """Signed distance of local point q to tool k (metres)."""
+    def local_sdf_grad(self, k, q):
+        """Signed distance of local point q to tool k (m) and its gradient (local frame, unit length
+        except at degenerate points). One evaluation per kind: analytic for boxes and spheres, the
+        derivative of the trilinear interpolant for meshes."""
         kind = self.kind[k]
         prm = self.prm[k]
         d = BIG
+        g = vec3(0.0, 1.0, 0.0)
         if kind == KIND_CONTAINER:
             hx, hz, height, wall = prm[0], prm[1], prm[2], prm[3]
-            outer = sd_box(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
+            d_out, g_out = box_sdf_grad(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
             big = height + 1.0
-            cavity = sd_box(q - vec3(0.0, wall + 0.5 * big, 0.0), vec3(hx, 0.5 * big, hz))
-            d = ti.max(outer, -cavity)
+            d_cav, g_cav = box_sdf_grad(q - vec3(0.0, wall + 0.5 * big, 0.0), vec3(hx, 0.5 * big, hz))
+            d, g = d_out, g_out
+            if -d_cav > d_out:
+                d, g = -d_cav, -g_cav
         elif kind == KIND_BOX:
-            d = sd_box(q, vec3(prm[0], prm[1], prm[2]))
+            d, g = box_sdf_grad(q, vec3(prm[0], prm[1], prm[2]))
         elif kind == KIND_SPHERE:
-            d = q.norm() - prm[0]
+            r = q.norm()
+            d = r - prm[0]
+            if r > 1e-12:
+                g = q / r
         elif kind == KIND_MESH:
-            d = self.mesh_sdf(k, q)
+            d, g = self.mesh_sdf_grad(k, q)
+        return d, g
+
+    @ti.func
+    def local_sdf(self, k, q):
+        d, _ = self.local_sdf_grad(k, q)
         return d
 
     @ti.func
-    def mesh_sdf(self, k, q):
+    def mesh_sdf_grad(self, k, q):
         origin = vec3(self.prm[k][0], self.prm[k][1], self.prm[k][2])
         voxel = self.prm[k][3]
         dims = self.mesh_dims[k]
@@ -145,16 +179,33 @@ class ShapeTable:
         base = self.mesh_offset[k]
         sy, sx = dims[2], dims[1] * dims[2]
         val = 0.0
+        grad = vec3(0.0, 0.0, 0.0)
         for c in ti.static(range(8)):
             dx, dy, dz = c >> 2 & 1, c >> 1 & 1, c & 1
-            w = ((f[0] if dx else 1.0 - f[0]) * (f[1] if dy else 1.0 - f[1]) * (f[2] if dz else 1.0 - f[2]))
-            idx = base + (i0[0] + dx) * sx + (i0[1] + dy) * sy + (i0[2] + dz)
-            val += w * self.voxels[idx]
-        return val + ((g - gc) * voxel).norm()
+            wx = f[0] if dx else 1.0 - f[0]
+            wy = f[1] if dy else 1.0 - f[1]
+            wz = f[2] if dz else 1.0 - f[2]
+            v = self.voxels[base + (i0[0] + dx) * sx + (i0[1] + dy) * sy + (i0[2] + dz)]
+            val += wx * wy * wz * v
+            grad += v * vec3((1.0 if dx else -1.0) * wy * wz, (1.0 if dy else -1.0) * wx * wz,
+                             (1.0 if dz else -1.0) * wx * wy)
+        outside = (g - gc) * voxel
+        dist_out = outside.norm()
+        n = grad / ti.max(grad.norm(), 1e-12)
+        if dist_out > 1e-9:
+            n = (n + outside / dist_out).normalized()
+        return val + dist_out, n
 
     @ti.func
     def to_local(self, k, p):
         return self.rot[k].transpose() @ (p - self.pos[k])
+
+    @ti.func
+    def sdf_normal(self, k, p):
+        """Signed distance of world point p to tool k at its current pose, and the outward normal
+        (world frame)."""
+        d, g = self.local_sdf_grad(k, self.to_local(k, p))
+        return d, self.rot[k] @ g
 
     @ti.func
     def sdf(self, k, p):
@@ -163,18 +214,9 @@ class ShapeTable:
 
     @ti.func
     def normal(self, k, p):
-        """Outward unit normal (world frame) at world point p: the SDF's central-difference gradient."""
-        q = self.to_local(k, p)
-        eps = 1e-4
-        if self.kind[k] == KIND_MESH:
-            eps = 0.5 * self.prm[k][3]
-        g = vec3(0.0, 0.0, 0.0)
-        for a in ti.static(range(3)):
-            e = vec3(0.0, 0.0, 0.0)
-            e[a] = eps
-            g[a] = self.local_sdf(k, q + e) - self.local_sdf(k, q - e)
-        n_local = g / ti.max(g.norm(), 1e-12)
-        return self.rot[k] @ n_local
+        """Outward unit normal (world frame) at world point p."""
+        _, n = self.sdf_normal(k, p)
+        return n
 
     @ti.func
     def displacement(self, k, p):

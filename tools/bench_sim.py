@@ -1,0 +1,130 @@
+"""Simulator throughput: a moving, tilting container of water at 2k, 5k and 10k particles.
+
+Reports particle-substeps per second, seconds per env step (8 inner steps), the time of a new
+world's first step in a fresh process (cold: empty Taichi cache; warm: cache filled) and a
+per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+SIZES = (2000, 5000, 10000)
+_FIRST_STEP_SNIPPET = (
+    "import time; t=time.perf_counter(); from fluidsim import World, BoxContainer, make_pose; "
+    "w=World(); w.add_tool(BoxContainer(0.1,0.1,0.2,0.02), make_pose()); "
+    "w.add_fluid_block((-0.05,0.02,-0.05),(0.05,0.1,0.05)); w.step(); print(time.perf_counter()-t)"
+)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--steps", type=int, default=10, help="env steps timed per size")
+    parser.add_argument("--no-compile", action="store_true", help="skip the cold/warm first-step runs")
+
+
+def moving_container_scene(world, n_target: int):
+    """A square cup holding about n_target particles; returns (cup index, particle count)."""
+    from fluidsim import BoxContainer, make_pose
+
+    s = world.cfg.spacing
+    side = max(4, int(round((n_target / 1.6) ** (1 / 3))))
+    layers = int(np.ceil(n_target / side ** 2))
+    inner = side * s + 1e-4
+    cup = BoxContainer(inner, inner, layers * s * 1.6 + 0.05, 0.025)
+    world.clear()
+    i = world.add_tool(cup, make_pose(position=(0.2, 0.0, 0.0)))
+    half = side * s / 2
+    n = world.add_fluid_block((0.2 - half, 0.025, -half), (0.2 + half, 0.025 + layers * s, half))
+    return i, n, cup
+
+
+def time_env_steps(world, cup_index, cup, env_steps: int, inner_steps: int = 8) -> float:
+    from fluidsim.transforms import apply_delta
+
+    pose = world.tool_pose(cup_index)
+    for _ in range(5):  # settle a little, warm caches
+        world.step()
+    t = time.perf_counter()
+    for k in range(env_steps):
+        delta = [0.002 * (1 if (k // 3) % 2 == 0 else -1), 0.0, 0.0, 0.0, 0.0, 0.003 * (1 if k % 2 else -1)]
+        for _ in range(inner_steps):
+            pose = apply_delta(pose, cup.pivot_local, delta)
+            world.set_tool_pose(cup_index, pose)
+            world.step()
+    return (time.perf_counter() - t) / env_steps
+
+
+def stage_profile(world) -> dict:
+    """Seconds per substep of each stage at the current scene (synchronised timing)."""
+    import taichi as ti
+
+    s, cfg, n = world.solver, world.cfg, world.num_particles
+    dt = cfg.substep_dt
+    g = cfg.gravity
+    totals: dict[str, float] = {}
+
+    def timed(name, fn, *args):
+        ti.sync()
+        t = time.perf_counter()
+        fn(*args)
+        ti.sync()
+        totals[name] = totals.get(name, 0.0) + time.perf_counter() - t
+
+    reps = 10
+    for _ in range(reps):
+        timed("ball", s.ball.predict, dt, *g)
+        timed("predict+collide", s.predict, n, dt, *g)
+        timed("neighbours", s.grid.build, s.pred, n, cfg.kernel_radius)
+        src = 0
+        for _ in range(cfg.iterations):
+            timed("lambda", s.compute_lambda, n, src)
+            timed("correction+collide", s.apply_correction, n, src)
+            src = 1 - src
+        timed("ball", s.ball.apply_fluid_impulse, n, cfg.particle_mass, dt)
+        timed("finalize", s.finalize, n, src, dt)
+        timed("vorticity", s.compute_vorticity, n)
+        timed("viscosity", s.apply_viscosity, n, dt)
+    total = sum(totals.values())
+    return {k: round(v / total, 3) for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}
+
+
+def first_step_seconds(cache_dir: str) -> float:
+    env = dict(os.environ, TI_OFFLINE_CACHE_FILE_PATH=cache_dir)
+    out = subprocess.run([sys.executable, "-c", _FIRST_STEP_SNIPPET], env=env, capture_output=True,
+                         text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def run(args) -> dict:
+    from fluidsim import World
+
+    world = World()
+    results: dict = {}
+    steps = 3 if args.quick else args.steps
+    print(f"{'particles':>9} {'s/env step':>11} {'particle-substeps/s':>20}")
+    for target in SIZES:
+        i, n, cup = moving_container_scene(world, target)
+        sec = time_env_steps(world, i, cup, steps)
+        rate = n * 8 * world.cfg.substeps / sec
+        print(f"{n:9d} {sec:11.4f} {rate:20.3g}")
+        results[f"seconds_per_env_step_{target // 1000}k"] = sec
+        results[f"particle_substeps_per_s_{target // 1000}k"] = rate
+        if target == 5000:
+            results["particle_substeps_per_s"] = rate
+            results["seconds_per_env_step"] = sec
+            results["particles_5k"] = n
+            results["profile_5k"] = stage_profile(world)
+            print("profile at 5k (fraction of substep time):", json.dumps(results["profile_5k"]))
+    if not args.no_compile:
+        with tempfile.TemporaryDirectory() as cold:
+            results["first_step_cold_s"] = first_step_seconds(cold)
+            results["first_step_warm_s"] = first_step_seconds(cold)
+        print(f"first step of a new process: cold cache {results['first_step_cold_s']:.2f} s, "
+              f"warm cache {results['first_step_warm_s']:.2f} s")
+    return results
