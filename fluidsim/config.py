@@ -65,6 +65,8 @@ class SimConfig:
     """Capacity of the particle fields; a scene may use any count up to it (runtime value)."""
     max_neighbors: int = 96
     """Capacity of each particle's neighbour list (FleX used 96); overflow raises."""
+    cells_per_kernel_radius: int = 2
+    """Neighbour-grid cells per kernel radius: 2 checks (5/6)^3 ~ 58% of the candidates of 1."""
     max_tools: int = 4
     """Capacity of the kinematic tool table."""
     mesh_voxels: int = 72 ** 3
@@ -75,7 +77,7 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"SimConfig.{name} must be a positive finite number, got {value!r}")
-        for name in ("substeps", "iterations", "max_particles", "max_neighbors", "max_tools",
+        for name in ("substeps", "iterations", "max_particles", "max_neighbors", "max_tools", "cells_per_kernel_radius",
                      "mesh_voxels", "scorr_n"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):

@@ -25,8 +25,13 @@ class PBFSolver:
         n_max = cfg.max_particles
         self.shapes = ShapeTable(cfg.max_tools, cfg.mesh_voxels)
         self.ball = FloatingBall(n_max, self.shapes, cfg.domain_lo, cfg.domain_hi)
-        self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius)
+        self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius,
+                                 cfg.cells_per_kernel_radius)
         self.x = ti.Vector.field(3, ti.f32, shape=n_max)       # positions at substep start
+        # Particles are kept in grid-cell order for memory locality (`sort_particles`); order[slot]
+        # is the particle's stable id, the index the World's API reports it under.
+        self.order = ti.field(ti.i32, shape=n_max)
+        self.order_scratch = ti.field(ti.i32, shape=n_max)
         # Predicted positions, two buffers (row 0 and 1) swapped between solver iterations by a
         # runtime index, so each stage compiles once.
         self.pred = ti.Vector.field(3, ti.f32, shape=(2, n_max))
@@ -269,6 +274,25 @@ class PBFSolver:
             self.v_new[i] = vi
         for i in range(n):
             self.v[i] = self.v_new[i]
+
+    @ti.kernel
+    def sort_particles(self, n: ti.i32):
+        """Permute particle state into the cell order of the last neighbour build (a spatial sort:
+        neighbours then sit close in memory). Changes storage only, never the physics' inputs."""
+        for t in range(n):
+            j = self.grid.sorted_ids[t]
+            self.pred[1, t] = self.x[j]
+            self.v_new[t] = self.v[j]
+            self.order_scratch[t] = self.order[j]
+        for t in range(n):
+            self.x[t] = self.pred[1, t]
+            self.v[t] = self.v_new[t]
+            self.order[t] = self.order_scratch[t]
+
+    @ti.kernel
+    def reset_order(self, start: ti.i32, stop: ti.i32):
+        for i in range(start, stop):
+            self.order[i] = i
 
     # --- one substep, host side --------------------------------------------------------------
     def substep(self, n: int, cfg: SimConfig) -> None:

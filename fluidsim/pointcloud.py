@@ -134,6 +134,11 @@ def build_cloud(frame: Frame, spec: CloudSpec, rng: np.random.Generator, world=N
     if needs_world and world is None:
         raise ValueError(f"CloudSpec(tool_mode={spec.tool_mode!r}, water_from_particles={spec.water_from_particles}) "
                          "needs the world: build_cloud(frame, spec, rng, world=world)")
+    if world is not None:
+        missing = [o for o in spec.objects if o >= ID_TOOL0 + len(world.tools)]
+        if missing:
+            raise ValueError(f"CloudSpec names {[object_name(o) for o in missing]} but the world has "
+                             f"{len(world.tools)} tool(s)")
     ids = frame.ids
     per_class: list[np.ndarray] = []
     for c, obj in enumerate(spec.objects):

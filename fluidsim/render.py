@@ -237,13 +237,12 @@ class Renderer:
                     if hit != 0:
                         # Newton steps along the ray onto the zero level set (exact for planes);
                         # skipped at grazing incidence, where the traced point is already within tol.
-                        n = self.shapes.normal(k, eye + t * d)
+                        s, n = self.shapes.sdf_normal(k, eye + t * d)
                         for _ in range(2):
                             cos = n.dot(d)
                             if cos < -0.05:
                                 t -= s / cos
-                                s = self.shapes.sdf(k, eye + t * d)
-                                n = self.shapes.normal(k, eye + t * d)
+                                s, n = self.shapes.sdf_normal(k, eye + t * d)
                         if t < best_t:
                             best_t, best_id, best_n = t, ID_TOOL0 + k, n
             self.solid_depth[v, u] = best_t * inv_len  # camera z = distance x cos(angle to the axis)

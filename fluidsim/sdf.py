@@ -61,8 +61,8 @@ class ShapeTable:
         self.rot_prev = ti.Matrix.field(3, 3, ti.f32, shape=max_tools)
         self.pos_prev = ti.Vector.field(3, ti.f32, shape=max_tools)
         self.voxels = ti.field(ti.f32, shape=mesh_voxels)
-        self._voxels_used = 0
-        self._mesh_slots: dict[int, int] = {}  # id(MeshSDF) -> offset, so a reused mesh uploads once
+        self._mesh_layout: tuple = ()  # the meshes whose voxels are in storage, in order (kept alive)
+        self._mesh_offsets: dict[int, int] = {}
 
     # --- host side --------------------------------------------------------------------------
     def clear(self) -> None:
@@ -72,6 +72,7 @@ class ShapeTable:
         """Upload kinds, parameters and mesh voxels of `shapes` (poses are set separately)."""
         if len(shapes) > self.max_tools:
             raise ValueError(f"{len(shapes)} tools exceed SimConfig.max_tools={self.max_tools}")
+        self._layout_meshes([s for s in shapes if isinstance(s, MeshSDF)])
         kinds = np.zeros(self.max_tools, np.int32)
         prm = np.zeros((self.max_tools, 8), np.float32)
         offsets = np.zeros(self.max_tools, np.int32)
@@ -80,7 +81,7 @@ class ShapeTable:
             kinds[k] = shape.kind
             prm[k] = shape.params()
             if isinstance(shape, MeshSDF):
-                offsets[k] = self._upload_mesh(shape)
+                offsets[k] = self._mesh_offsets[id(shape)]
                 dims[k] = shape.dims
         self.kind.from_numpy(kinds)
         self.prm.from_numpy(prm)
@@ -88,24 +89,26 @@ class ShapeTable:
         self.mesh_dims.from_numpy(dims)
         self.count[None] = len(shapes)
 
-    def _upload_mesh(self, mesh: MeshSDF) -> int:
-        if id(mesh) in self._mesh_slots:
-            return self._mesh_slots[id(mesh)]
-        size = int(np.prod(mesh.dims))
-        if self._voxels_used + size > self.mesh_voxels:
-            # Storage is full of earlier meshes: start over (meshes still in use are re-uploaded
-            # by the caller's `load`, which walks every current shape).
-            self._voxels_used, self._mesh_slots = 0, {}
-            if size > self.mesh_voxels:
-                raise ValueError(f"MeshSDF {mesh.name!r} needs {size} voxels, more than "
-                                 f"SimConfig.mesh_voxels={self.mesh_voxels}; raise it or coarsen the mesh")
-        offset = self._voxels_used
-        full = self.voxels.to_numpy()
-        full[offset:offset + size] = mesh.values.reshape(-1)
+    def _layout_meshes(self, meshes: list[MeshSDF]) -> None:
+        """Place the voxels of every mesh in use one after another; upload only when that changes."""
+        unique = list({id(m): m for m in meshes}.values())
+        layout = tuple(unique)
+        if len(layout) == len(self._mesh_layout) and all(a is b for a, b in zip(layout, self._mesh_layout)):
+            return
+        total = sum(int(np.prod(m.dims)) for m in unique)
+        if total > self.mesh_voxels:
+            names = ", ".join(repr(m.name) for m in unique)
+            raise ValueError(f"MeshSDF {names} need {total} voxels, more than SimConfig.mesh_voxels="
+                             f"{self.mesh_voxels}; raise it or coarsen the meshes")
+        full = np.zeros(self.mesh_voxels, np.float32)
+        offsets, cursor = {}, 0
+        for m in unique:
+            size = int(np.prod(m.dims))
+            full[cursor:cursor + size] = m.values.reshape(-1)
+            offsets[id(m)] = cursor
+            cursor += size
         self.voxels.from_numpy(full)
-        self._voxels_used += size
-        self._mesh_slots[id(mesh)] = offset
-        return offset
+        self._mesh_layout, self._mesh_offsets = layout, offsets
 
     def set_poses(self, poses_prev: np.ndarray, poses_cur: np.ndarray) -> None:
         """Poses (K, 4, 4) at the start and end of the coming substep, K = number of tools."""

@@ -254,7 +254,7 @@ class MeshSDF(Shape):
         """Trilinear lookup (outside the grid: distance to the grid box plus the clamped value)."""
         p = np.asarray(points_local, float)
         g = (p - self.origin) / self.voxel_size
-        gc = np.clip(g, 0, self.dims - 1 - 1e-6)
+        gc = np.clip(g, 0, self.dims - 1 - 1e-4)  # as the Taichi lookup
         i0 = np.floor(gc).astype(int)
         f = gc - i0
         v = self.values

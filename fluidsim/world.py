@@ -25,7 +25,7 @@ def _solver_for(cfg: SimConfig):
     from .pbf import PBFSolver
 
     key = (cfg.max_particles, cfg.max_neighbors, cfg.max_tools, cfg.mesh_voxels,
-           tuple(cfg.domain_lo), tuple(cfg.domain_hi), round(cfg.kernel_radius, 9))
+           tuple(cfg.domain_lo), tuple(cfg.domain_hi), round(cfg.kernel_radius, 9), cfg.cells_per_kernel_radius)
     solver = _SOLVERS.get(key)
     if solver is None:
         solver = _SOLVERS[key] = PBFSolver(cfg)
@@ -51,7 +51,12 @@ class World:
 
     # --- building a scene --------------------------------------------------------------------
     def clear(self) -> None:
-        """Remove every particle, tool and the ball; keep fields and compiled kernels."""
+        """Remove every particle, tool and the ball; keep fields and compiled kernels.
+
+        Worlds of one capacity share their fields: the World that called clear() last owns them,
+        and an older World raises until it calls clear() itself.
+        """
+        self.solver.owner = self
         self.solver.configure(self.cfg)
         self.num_particles = 0
         self.tools: list[Shape] = []
@@ -67,6 +72,7 @@ class World:
 
     def add_tool(self, shape: Shape, pose=None) -> int:
         """Add a kinematic SDF tool at `pose` (4x4, default identity); return its index."""
+        self._check_owner()
         if not isinstance(shape, Shape):
             raise TypeError(f"add_tool expects a fluidsim shape, got {type(shape).__name__}")
         if len(self.tools) >= self.cfg.max_tools:
@@ -81,6 +87,7 @@ class World:
 
     def add_particles(self, positions, velocities=None) -> int:
         """Append fluid particles at (M, 3) world positions (m), with optional velocities (m/s)."""
+        self._check_owner()
         pos = np.asarray(positions, dtype=np.float32)
         if pos.ndim != 2 or pos.shape[1] != 3:
             raise ValueError(f"positions must have shape (M, 3), got {pos.shape}")
@@ -100,6 +107,7 @@ class World:
             full = field.to_numpy()
             full[self.num_particles:self.num_particles + m] = values
             field.from_numpy(full)
+        self.solver.reset_order(self.num_particles, self.num_particles + m)
         self.num_particles += m
         return m
 
@@ -124,6 +132,7 @@ class World:
 
     def add_ball(self, radius: float, density_ratio: float, center) -> None:
         """Add the dynamic ball: radius (m), density relative to the fluid, centre (world, m)."""
+        self._check_owner()
         if not (math.isfinite(radius) and radius > 0):
             raise ValueError(f"ball radius must be positive, got {radius}")
         if not (math.isfinite(density_ratio) and density_ratio > 0):
@@ -143,8 +152,11 @@ class World:
 
     def step(self) -> None:
         """Advance one inner step of cfg.dt: cfg.substeps PBF substeps."""
+        self._check_owner()
         cfg, s = self.cfg, self.solver
         n_sub = cfg.substeps
+        if self.num_particles and self.steps % 4 == 0 and self.steps > 0:
+            s.sort_particles(self.num_particles)  # uses the last neighbour build's cell order
         start = [p.copy() for p in self._poses]
         prev = start
         for k in range(n_sub):
@@ -169,17 +181,26 @@ class World:
             self.solver.shapes.set_poses(np.asarray(prev), np.asarray(cur))
 
     # --- queries -----------------------------------------------------------------------------
+    def _by_id(self, field) -> np.ndarray:
+        """Per-particle values in id order (storage is in cell order, see PBFSolver.sort_particles)."""
+        self._check_owner()
+        n = self.num_particles
+        values = field.to_numpy()[:n]
+        out = np.empty_like(values)
+        out[self.solver.order.to_numpy()[:n]] = values
+        return out
+
     def particle_positions(self) -> np.ndarray:
-        """(N, 3) float32 world positions (m)."""
-        return self.solver.x.to_numpy()[: self.num_particles]
+        """(N, 3) float32 world positions (m), particle i always at row i."""
+        return self._by_id(self.solver.x)
 
     def particle_velocities(self) -> np.ndarray:
         """(N, 3) float32 velocities (m/s)."""
-        return self.solver.v.to_numpy()[: self.num_particles]
+        return self._by_id(self.solver.v)
 
     def particle_densities(self) -> np.ndarray:
         """(N,) number density of each particle divided by the rest density, at the last iteration."""
-        return self.solver.density.to_numpy()[: self.num_particles] / self.derived.rest_density
+        return self._by_id(self.solver.density) / self.derived.rest_density
 
     def tool_pose(self, index: int) -> np.ndarray:
         self._check_tool(index)
@@ -228,6 +249,11 @@ class World:
             if j != index and collision.shapes_intersect(shape, pose, self.tools[j], self._poses[j], margin):
                 return False
         return True
+
+    def _check_owner(self) -> None:
+        if getattr(self.solver, "owner", None) is not self:
+            raise RuntimeError("this World's fields now hold another World's scene (Worlds of one capacity "
+                               "share them); call clear() and rebuild, or keep one World per process")
 
     def _check_tool(self, index: int) -> None:
         if not (isinstance(index, (int, np.integer)) and 0 <= index < len(self.tools)):

@@ -193,3 +193,29 @@ def test_many_resets_without_recompiling_or_growing_memory(world, rng):
         scene()
     assert compiled_kernel_count() == kernels
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss < 20
+
+
+def test_worlds_of_one_capacity_share_fields_safely(world):
+    """A second World of the same capacity takes the fields over; the first one then raises
+    instead of silently showing the other scene, and works again after clear()."""
+    world.clear()
+    world.add_tool(BoxContainer(0.1, 0.1, 0.2), make_pose())
+    other = World()
+    other.add_fluid_block((-0.02, 0.05, -0.02), (0.02, 0.09, 0.02))
+    with pytest.raises(RuntimeError, match="another World"):
+        world.step()
+    world.clear()
+    world.step()
+    assert world.num_particles == 0
+
+
+def test_several_meshes_get_their_own_voxels(world, rng):
+    """Two different mesh tools in one scene each keep their own SDF (no voxel overwrite)."""
+    world.clear()
+    a = MeshSDF(trimesh.creation.icosphere(subdivisions=3, radius=0.04), resolution=24, name="a")
+    b = MeshSDF(trimesh.creation.box(extents=(0.06, 0.06, 0.06)), resolution=24, name="b")
+    world.add_tool(a, make_pose(position=(0.0, 0.2, 0.0)))
+    world.add_tool(b, make_pose(position=(0.3, 0.2, 0.0)))
+    pts = rng.uniform(-0.03, 0.03, (200, 3))
+    assert np.allclose(world.tool_sdf(0, pts + [0.0, 0.2, 0.0]), a.sdf(pts), atol=1e-5)
+    assert np.allclose(world.tool_sdf(1, pts + [0.3, 0.2, 0.0]), b.sdf(pts), atol=1e-5)
