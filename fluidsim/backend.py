@@ -24,7 +24,8 @@ def init_taichi(arch: str = "cpu") -> str:
     if arch not in _ARCHS:
         raise ValueError(f"unknown arch {arch!r}; valid: {sorted(_ARCHS)}")
     kwargs = dict(arch=_ARCHS[arch], default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
-                  log_level=ti.WARN, random_seed=0)
+                  log_level=ti.WARN, random_seed=0,
+                  kernel_profiler=os.environ.get("FLUIDSIM_KERNEL_PROFILER", "") == "1")
     if arch == "cpu" and os.environ.get("FLUIDSIM_CPU_THREADS"):
         kwargs["cpu_max_num_threads"] = int(os.environ["FLUIDSIM_CPU_THREADS"])
     ti.init(**kwargs)

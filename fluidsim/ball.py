@@ -94,16 +94,16 @@ class FloatingBall:
         self.center[None] = c
         self.velocity[None] = v
 
-    @ti.kernel
-    def predict(self, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
-        """Gravity, advance the centre, then keep it out of solids."""
+    @ti.func
+    def predict(self, dt, gravity):
+        """Gravity, advance the centre, then keep it out of solids (a serial stage)."""
         if self.active[None]:
-            self.velocity[None] += dt * vec3(gx, gy, gz)
+            self.velocity[None] += dt * gravity
             self.center[None] += dt * self.velocity[None]
             self.resolve_solids(dt)
 
-    @ti.kernel
-    def apply_fluid_impulse(self, n: ti.i32, particle_mass: ti.f32, dt: ti.f32):
+    @ti.func
+    def apply_fluid_impulse(self, n, particle_mass, dt):
         """Sum the particles' pushes in a fixed order (bit-reproducible) and take the opposite impulse."""
         if self.active[None]:
             total = vec3(0.0, 0.0, 0.0)

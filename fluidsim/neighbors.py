@@ -51,6 +51,11 @@ class NeighborGrid:
     @ti.kernel
     def build(self, pos: ti.template(), n: ti.i32, h: ti.f32):
         """Neighbour lists for positions pos[0, :n] (a 2-row field: the solver's prediction buffers)."""
+        self.build_lists(pos, n, h)
+
+    @ti.func
+    def build_lists(self, pos: ti.template(), n, h):
+        """The stages of `build`, for inlining into a solver kernel."""
         for _ in range(1):
             self.box_lo[None] = self.grid_dims
             self.box_hi[None] = -ti.Vector([1, 1, 1])

@@ -137,14 +137,14 @@ class PBFSolver:
         return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
 
     # --- the stages of one substep -----------------------------------------------------------
-    @ti.kernel
+    @ti.func
     def predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
         for i in range(n):
             v = self.v[i] + dt * vec3(gx, gy, gz)
             self.v[i] = v
             self.pred[0, i] = self.project(i, self.x[i] + dt * v)
 
-    @ti.kernel
+    @ti.func
     def compute_lambda(self, n: ti.i32, src: ti.i32):
         """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
         h = self.k["h"][None]
@@ -184,7 +184,7 @@ class PBFSolver:
             self.density[i] = rho
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + grad_i.norm_sqr() + eps * rho0 * rho0)
 
-    @ti.kernel
+    @ti.func
     def apply_correction(self, n: ti.i32, src: ti.i32):
         """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions."""
         rho0 = self.k["rest_density"][None]
@@ -208,7 +208,7 @@ class PBFSolver:
             self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
             self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0)
 
-    @ti.kernel
+    @ti.func
     def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
         """Friction and restitution against tools, then velocities from positions; x <- x*."""
         clearance = self.k["clearance"][None]
@@ -230,7 +230,7 @@ class PBFSolver:
             self.v[i] = (p - x) / dt
             self.x[i] = p
 
-    @ti.kernel
+    @ti.func
     def compute_vorticity(self, n: ti.i32):
         """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), from the last pair cache."""
         rho0 = self.k["rest_density"][None]
@@ -242,7 +242,7 @@ class PBFSolver:
                 w -= (self.v[self.grid.ids[i, s]] - self.v[i]).cross(ti.Vector([gw[0], gw[1], gw[2]]))
             self.omega[i] = w / rho0
 
-    @ti.kernel
+    @ti.func
     def apply_viscosity(self, n: ti.i32, dt: ti.f32):
         """XSPH viscosity, vorticity confinement and optional cohesion into v_new, then v <- v_new.
 
@@ -294,21 +294,31 @@ class PBFSolver:
         for i in range(start, stop):
             self.order[i] = i
 
-    # --- one substep, host side --------------------------------------------------------------
+    # --- the kernels: one launch per group of stages (a launch costs ~40 us on a CPU) ----------
+    @ti.kernel
+    def begin_substep(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32):
+        self.ball.predict(dt, vec3(gx, gy, gz))
+        self.predict(n, dt, gx, gy, gz)
+        self.grid.build_lists(self.pred, n, h)
+
+    @ti.kernel
+    def iterate(self, n: ti.i32, src: ti.i32):
+        self.compute_lambda(n, src)
+        self.apply_correction(n, src)
+
+    @ti.kernel
+    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32):
+        self.ball.apply_fluid_impulse(n, particle_mass, dt)
+        self.finalize(n, src, dt)
+        self.compute_vorticity(n)
+        self.apply_viscosity(n, dt)
+
     def substep(self, n: int, cfg: SimConfig) -> None:
+        """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
         dt = cfg.substep_dt
-        g = cfg.gravity
-        self.ball.predict(dt, *g)
-        self.predict(n, dt, *g)
-        self.grid.build(self.pred, n, cfg.kernel_radius)
+        self.begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
         src = 0
         for _ in range(cfg.iterations):
-            self.compute_lambda(n, src)
-            self.apply_correction(n, src)
+            self.iterate(n, src)
             src = 1 - src
-        self.ball.apply_fluid_impulse(n, cfg.particle_mass, dt)
-        self.finalize(n, src, dt)
-        if cfg.xsph_viscosity > 0 or cfg.vorticity_epsilon > 0 or cfg.cohesion > 0:
-            if cfg.vorticity_epsilon > 0:
-                self.compute_vorticity(n)
-            self.apply_viscosity(n, dt)
+        self.end_substep(n, src, dt, cfg.particle_mass)

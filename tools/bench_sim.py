@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -60,37 +61,47 @@ def time_env_steps(world, cup_index, cup, env_steps: int, inner_steps: int = 8) 
     return (time.perf_counter() - t) / env_steps
 
 
-def stage_profile(world) -> dict:
-    """Seconds per substep of each stage at the current scene (synchronised timing)."""
-    import taichi as ti
+_PROFILE_SNIPPET = """
+import json, taichi as ti
+from fluidsim import World
+from tools.bench_sim import moving_container_scene, time_env_steps
+w = World()
+i, n, cup = moving_container_scene(w, 5000)
+time_env_steps(w, i, cup, 2)
+ti.profiler.clear_kernel_profiler_info()
+time_env_steps(w, i, cup, 4)
+import io, contextlib
+buf = io.StringIO()
+with contextlib.redirect_stdout(buf):
+    ti.profiler.print_kernel_profiler_info()
+print("PROFILE" + json.dumps(buf.getvalue()))
+"""
 
-    s, cfg, n = world.solver, world.cfg, world.num_particles
-    dt = cfg.substep_dt
-    g = cfg.gravity
+# Offloaded tasks (kernel name -> task index -> stage) of the solver's kernels; the rest: "other".
+_STAGES = {
+    "begin_substep": {1: "predict+collide", 9: "neighbours"},
+    "iterate": {1: "lambda", 3: "correction+collide"},
+    "end_substep": {1: "finalize", 3: "vorticity", 5: "viscosity", 6: "viscosity"},
+}
+_LINE = re.compile(r"\[\s*[\d.]+%\s+([\d.]+) s\s+\d+x.*\]\s+(\w+?)_c\d+_\d+_kernel_(\d+)_")
+
+
+def stage_profile() -> dict:
+    """Fraction of solver time per stage at ~5k particles, from Taichi's kernel profiler (run in a
+    subprocess, since the profiler must be switched on when Taichi starts)."""
+    env = dict(os.environ, FLUIDSIM_KERNEL_PROFILER="1")
+    out = subprocess.run([sys.executable, "-c", _PROFILE_SNIPPET], env=env, capture_output=True, text=True,
+                         check=True)
+    text = json.loads(out.stdout.split("PROFILE", 1)[1].strip())
     totals: dict[str, float] = {}
-
-    def timed(name, fn, *args):
-        ti.sync()
-        t = time.perf_counter()
-        fn(*args)
-        ti.sync()
-        totals[name] = totals.get(name, 0.0) + time.perf_counter() - t
-
-    reps = 10
-    for _ in range(reps):
-        timed("ball", s.ball.predict, dt, *g)
-        timed("predict+collide", s.predict, n, dt, *g)
-        timed("neighbours", s.grid.build, s.pred, n, cfg.kernel_radius)
-        src = 0
-        for _ in range(cfg.iterations):
-            timed("lambda", s.compute_lambda, n, src)
-            timed("correction+collide", s.apply_correction, n, src)
-            src = 1 - src
-        timed("ball", s.ball.apply_fluid_impulse, n, cfg.particle_mass, dt)
-        timed("finalize", s.finalize, n, src, dt)
-        timed("vorticity", s.compute_vorticity, n)
-        timed("viscosity", s.apply_viscosity, n, dt)
-    total = sum(totals.values())
+    for line in text.splitlines():
+        m = _LINE.search(line)
+        if not m:
+            continue
+        seconds, kernel, task = float(m.group(1)), m.group(2), int(m.group(3))
+        stage = _STAGES.get(kernel, {}).get(task, "neighbours" if kernel == "begin_substep" else "other")
+        totals[stage] = totals.get(stage, 0.0) + seconds
+    total = sum(totals.values()) or 1.0
     return {k: round(v / total, 3) for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}
 
 
@@ -119,8 +130,8 @@ def run(args) -> dict:
             results["particle_substeps_per_s"] = rate
             results["seconds_per_env_step"] = sec
             results["particles_5k"] = n
-            results["profile_5k"] = stage_profile(world)
-            print("profile at 5k (fraction of substep time):", json.dumps(results["profile_5k"]))
+    results["profile_5k"] = stage_profile()
+    print("profile at 5k (fraction of solver time):", json.dumps(results["profile_5k"]))
     if not args.no_compile:
         with tempfile.TemporaryDirectory() as cold:
             results["first_step_cold_s"] = first_step_seconds(cold)
