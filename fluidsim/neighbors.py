@@ -92,8 +92,10 @@ class NeighborGrid:
             z_lo, z_hi = ti.max(c0[2] - self.reach, 0), ti.min(c0[2] + self.reach, ext[2] - 1)
             k = 0
             # Cells along z are consecutive in the sorted order: contiguous ranges in a fixed order.
-            for dx, dy in ti.static(ti.ndrange((-self.reach, self.reach + 1), (-self.reach, self.reach + 1))):
-                cx, cy = c0[0] + dx, c0[1] + dy
+            width = 2 * self.reach + 1
+            for column in range(width * width):
+                cx = c0[0] + column // width - self.reach
+                cy = c0[1] + column % width - self.reach
                 if 0 <= cx < ext[0] and 0 <= cy < ext[1]:
                     row = (cx * ext[1] + cy) * ext[2]
                     for s in range(self.cell_start[row + z_lo], self.cell_start[row + z_hi + 1]):

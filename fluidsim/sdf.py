@@ -183,15 +183,14 @@ class ShapeTable:
         sy, sx = dims[2], dims[1] * dims[2]
         val = 0.0
         grad = vec3(0.0, 0.0, 0.0)
-        for c in ti.static(range(8)):
-            dx, dy, dz = c >> 2 & 1, c >> 1 & 1, c & 1
-            wx = f[0] if dx else 1.0 - f[0]
-            wy = f[1] if dy else 1.0 - f[1]
-            wz = f[2] if dz else 1.0 - f[2]
+        for c in range(8):  # the cell's corners (runtime loop: compact code in every caller)
+            dx, dy, dz = (c >> 2) & 1, (c >> 1) & 1, c & 1
+            wx = dx * f[0] + (1 - dx) * (1.0 - f[0])
+            wy = dy * f[1] + (1 - dy) * (1.0 - f[1])
+            wz = dz * f[2] + (1 - dz) * (1.0 - f[2])
             v = self.voxels[base + (i0[0] + dx) * sx + (i0[1] + dy) * sy + (i0[2] + dz)]
             val += wx * wy * wz * v
-            grad += v * vec3((1.0 if dx else -1.0) * wy * wz, (1.0 if dy else -1.0) * wx * wz,
-                             (1.0 if dz else -1.0) * wx * wy)
+            grad += v * vec3((2 * dx - 1) * wy * wz, (2 * dy - 1) * wx * wz, (2 * dz - 1) * wx * wy)
         outside = (g - gc) * voxel
         dist_out = outside.norm()
         n = grad / ti.max(grad.norm(), 1e-12)
