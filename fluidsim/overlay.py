@@ -9,7 +9,9 @@ Pixels follow `Camera`: column u, row v, row 0 at the top.
 Every function returns a new (H, W, 3) uint8 array and leaves its input untouched:
 
     frame = overlay_cloud(frame, camera, obs["points"], obs["classes"])
-    frame = overlay_flow(frame, camera, tool_points, flow, scale=20.0, color=FLOW_COLORS["ground_truth"])
+    frame = overlay_flow(frame, camera, tool_points, flow, scale=10.0, color=FLOW_COLORS["ground_truth"])
+    frame = overlay_step(frame, camera, step, step["action"], scale=10.0)     # cloud + flow of an action
+    frame = overlay_prediction(frame, camera, policy.predict_flow(obs), scale=10.0)   # policy's flows
 
 An arrow goes from a point p to p + scale * flow (scale is unitless: metres drawn per metre of
 flow); arrows are drawn over everything (no depth test), cloud points nearest-first (z-buffered).
@@ -142,13 +144,16 @@ def _draw_segments(canvas, a, b, color, thickness: float) -> None:
 
 
 # --- public ----------------------------------------------------------------------------------------
-def overlay_cloud(rgb, camera: Camera, points, classes, colors=None, radius: float = 1.0) -> np.ndarray:
+def overlay_cloud(rgb, camera: Camera, points, classes, colors=None, radius: float = 1.0,
+                  alpha: float = 1.0) -> np.ndarray:
     """The frame with each point drawn as a disk of `radius` pixels in its class colour.
 
     points (M, 3) world; classes (M,) indices; colors: per-class table (K, 3) uint8 (default
     CLASS_COLORS). Nearer points cover farther ones; points behind the camera or off the frame are
-    skipped. radius 0 draws single pixels.
+    skipped. radius 0 draws single pixels. alpha < 1 blends the colours over the frame.
     """
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must lie in [0, 1], got {alpha}")
     canvas = _canvas(rgb)
     cam = _camera_for(camera, canvas)
     p = _points3(points, "points")
@@ -163,8 +168,11 @@ def overlay_cloud(rgb, camera: Camera, points, classes, colors=None, radius: flo
     order = np.argsort(-z, kind="stable")            # far first: near points are painted last
     u = np.floor(uv[order, 0]).astype(np.int64)
     v = np.floor(uv[order, 1]).astype(np.int64)
-    _stamp_zbuffered(canvas, u, v, col[order], radius)
-    return canvas
+    painted = canvas.copy()
+    _stamp_zbuffered(painted, u, v, col[order], radius)
+    if alpha >= 1.0:
+        return painted
+    return np.round(alpha * painted + (1.0 - alpha) * canvas).astype(np.uint8)
 
 
 def _stamp_zbuffered(canvas, u, v, colors, radius) -> None:
@@ -228,16 +236,16 @@ def overlay_flow(rgb, camera: Camera, points, flow, scale: float = 1.0,
 
 
 def overlay_step(rgb, camera: Camera, obs: dict, action6=None, scale: float | None = None,
-                 color=FLOW_COLORS["ground_truth"], radius: float = 1.0) -> np.ndarray:
+                 color=FLOW_COLORS["ground_truth"], radius: float = 1.0, alpha: float = 0.6) -> np.ndarray:
     """One rollout frame: the observation's cloud in class colours and, if `action6` (the 6-vector
     delta about obs["pivot"], e.g. info["action_executed"]) is given, the flow it induces on the
     tool points (class 0) as arrows. scale None: `nice_scale` for this frame (pass a fixed scale for
-    a video, so arrow lengths compare across frames)."""
+    a video, so arrow lengths compare across frames). radius, alpha: of the cloud's dots."""
     from .pointcloud import tool_flow   # here, not at the top: the rest of the module is numpy only
 
     points = np.asarray(obs["points"], np.float64).reshape(-1, 3)
     classes = np.asarray(obs["classes"]).reshape(-1)
-    frame = overlay_cloud(rgb, camera, points, classes, radius=radius)
+    frame = overlay_cloud(rgb, camera, points, classes, radius=radius, alpha=alpha)
     if action6 is None:
         return frame
     tool = points[classes == 0]
@@ -246,3 +254,25 @@ def overlay_step(rgb, camera: Camera, obs: dict, action6=None, scale: float | No
         extent = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
         scale = nice_scale(float(np.linalg.norm(flow, axis=1).max()) if len(flow) else 0.0, extent)
     return overlay_flow(frame, camera, tool, flow, scale, color)
+
+
+def overlay_prediction(rgb, camera: Camera, prediction: dict, scale: float, radius: float = 1.0,
+                       alpha: float = 0.6) -> np.ndarray:
+    """One frame of a policy rollout: the cloud the policy saw and, on its tool points (class 0),
+    the flow it predicted before the SVD (FLOW_COLORS["predicted"]) and the flow of the SVD's
+    transform (FLOW_COLORS["svd"]).
+
+    prediction: {"points" (M, 3), "classes" (M,), "flow" (M, 3) metres per inner step or None,
+    "rotation" (3, 3), "translation" (3,)} with the transform q -> R q + t (world), as returned by
+    the policy hook `predict_flow(obs)` (tools/flowviz.py describes it).
+    """
+    points = np.asarray(prediction["points"], np.float64).reshape(-1, 3)
+    classes = np.asarray(prediction["classes"]).reshape(-1)
+    frame = overlay_cloud(rgb, camera, points, classes, radius=radius, alpha=alpha)
+    tool = points[classes == 0]
+    if prediction.get("flow") is not None:
+        flow = np.asarray(prediction["flow"], np.float64).reshape(-1, 3)[classes == 0]
+        frame = overlay_flow(frame, camera, tool, flow, scale, FLOW_COLORS["predicted"])
+    rot = np.asarray(prediction["rotation"], np.float64)
+    moved = tool @ rot.T + np.asarray(prediction["translation"], np.float64)
+    return overlay_flow(frame, camera, tool, moved - tool, scale, FLOW_COLORS["svd"])
