@@ -25,7 +25,7 @@ _FIRST_STEP_SNIPPET = (
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--steps", type=int, default=10, help="env steps timed per size")
+    parser.add_argument("--steps", type=int, default=12, help="env steps timed per size (in blocks of 2)")
     parser.add_argument("--no-compile", action="store_true", help="skip the cold/warm first-step runs")
 
 
@@ -45,20 +45,29 @@ def moving_container_scene(world, n_target: int):
     return i, n, cup
 
 
-def time_env_steps(world, cup_index, cup, env_steps: int, inner_steps: int = 8) -> float:
+def time_env_steps(world, cup_index, cup, env_steps: int, inner_steps: int = 8) -> tuple[float, float]:
+    """Seconds per env step of the moving cup: (best, median) over blocks of 2 env steps.
+
+    The best block is the figure to compare (this machine is shared and noisy; timeit takes the
+    minimum for the same reason); the median shows the spread.
+    """
     from fluidsim.transforms import apply_delta
 
     pose = world.tool_pose(cup_index)
     for _ in range(5):  # settle a little, warm caches
         world.step()
-    t = time.perf_counter()
-    for k in range(env_steps):
-        delta = [0.002 * (1 if (k // 3) % 2 == 0 else -1), 0.0, 0.0, 0.0, 0.0, 0.003 * (1 if k % 2 else -1)]
-        for _ in range(inner_steps):
-            pose = apply_delta(pose, cup.pivot_local, delta)
-            world.set_tool_pose(cup_index, pose)
-            world.step()
-    return (time.perf_counter() - t) / env_steps
+    blocks = []
+    for k in range(max(1, env_steps // 2)):
+        t = time.perf_counter()
+        for j in range(2):
+            step = 2 * k + j
+            delta = [0.002 * (1 if (step // 3) % 2 == 0 else -1), 0.0, 0.0, 0.0, 0.0, 0.003 * (1 if step % 2 else -1)]
+            for _ in range(inner_steps):
+                pose = apply_delta(pose, cup.pivot_local, delta)
+                world.set_tool_pose(cup_index, pose)
+                world.step()
+        blocks.append((time.perf_counter() - t) / 2)
+    return float(np.min(blocks)), float(np.median(blocks))
 
 
 _PROFILE_SNIPPET = """
@@ -117,13 +126,14 @@ def run(args) -> dict:
 
     world = World()
     results: dict = {}
-    steps = 3 if args.quick else args.steps
-    print(f"{'particles':>9} {'s/env step':>11} {'particle-substeps/s':>20}")
+    steps = 4 if args.quick else args.steps
+    print(f"{'particles':>9} {'s/env step (best)':>18} {'(median)':>9} {'particle-substeps/s':>20}")
     for target in SIZES:
         i, n, cup = moving_container_scene(world, target)
-        sec = time_env_steps(world, i, cup, steps)
+        sec, median = time_env_steps(world, i, cup, steps)
         rate = n * 8 * world.cfg.substeps / sec
-        print(f"{n:9d} {sec:11.4f} {rate:20.3g}")
+        print(f"{n:9d} {sec:18.4f} {median:9.4f} {rate:20.3g}")
+        results[f"seconds_per_env_step_median_{target // 1000}k"] = median
         results[f"seconds_per_env_step_{target // 1000}k"] = sec
         results[f"particle_substeps_per_s_{target // 1000}k"] = rate
         if target == 5000:

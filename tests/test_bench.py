@@ -1,0 +1,24 @@
+"""The benchmarks run and end with one JSON line holding the figures the issues track."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite,keys", [
+    ("sim", ["particle_substeps_per_s", "seconds_per_env_step", "profile_5k"]),
+    ("render", ["render_ms_128"]),
+    ("tfn", ["train_step_s_2000", "infer_ms_2000"]),
+])
+def test_bench_suite_ends_with_json(suite, keys):
+    extra = ["--no-compile"] if suite == "sim" else []
+    out = subprocess.run([sys.executable, "-m", "tools.bench", suite, "--quick", "--json", *extra],
+                         capture_output=True, text=True, timeout=900, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in keys:
+        assert key in result
+    for key, value in result.items():
+        if isinstance(value, float):
+            assert value > 0, key
