@@ -1,0 +1,29 @@
+# PourWater-3D, directvector, sized for this 2-vCPU machine: demos + training + evaluation of one
+# ToolFlowNet run within about 60 minutes. Fewer demos, points, neighbours, epochs and evaluation
+# episodes than the paper (configs/pour3d_directvector_paper.yaml); bf16 MLPs.
+task: PourWater-3D
+protocol: cpu
+protocol_seeds: [0]
+run_dir: runs/pour3d_directvector_cpu
+policy:
+  method: directvector
+  max_points: 512
+  neighbors1: 16
+  neighbors2: 16
+  loss: mse
+  consistency_weight: 0.0     # unused by Direct Vector
+  target_scale: 250.0
+  bf16: true
+data:
+  path: data/PourWater-3D_50
+  num_demos: 50
+  generate_seed: 0
+train:
+  epochs: 30
+  batch_size: 24
+  lr: 1.0e-4
+  seed: 0
+eval:
+  every_epochs: 10
+  episodes: 10
+  seed_start: 100000

@@ -1,0 +1,304 @@
+"""Demonstration datasets on disk: the `tfn-demos` format (docs/interfaces.md), writer and reader.
+
+A dataset is a folder with `manifest.json` and one `episode_00000.npz` per kept demonstration.
+Units and frames are those of the task API: world frame (y up), metres, radians; `action` is the
+executed per-inner-step SE(3) delta about the tool pivot `[dx, dy, dz, rx, ry, rz]`.
+
+Every write is atomic (a temporary file in the same folder, then `os.replace`), so a killed writer
+leaves either the old or the new file, never half of one. Reopening an existing folder with
+`DatasetWriter` continues it: an episode whose seed is already recorded is not written again.
+
+numpy only: this module must not import torch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+from collections import OrderedDict
+from typing import Iterator, Mapping, Sequence
+
+import numpy as np
+
+FORMAT_NAME = "tfn-demos"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+
+# name -> (dtype, shape with None for a free size); "P" = all points, "T" = steps, "S" = state size
+EPISODE_ARRAYS: dict[str, tuple[type, tuple]] = {
+    "points": (np.float32, ("P", 3)),
+    "classes": (np.int8, ("P",)),
+    "offsets": (np.int64, ("T+1",)),
+    "tool_pose": (np.float32, ("T", 4, 4)),
+    "pivot": (np.float32, ("T", 3)),
+    "action": (np.float32, ("T", 6)),
+    "action_commanded": (np.float32, ("T", 6)),
+    "state": (np.float32, ("T", "S")),
+    "reward": (np.float32, ("T",)),
+}
+STEP_KEYS = ("points", "classes", "tool_pose", "pivot", "action", "action_commanded", "state", "reward")
+
+
+def _atomic_write_bytes(path: str, write) -> None:
+    """Call `write(fileobj)` on a temporary file next to `path`, then rename it onto `path`."""
+    folder, name = os.path.split(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _episode_file(index: int) -> str:
+    return f"episode_{index:05d}.npz"
+
+
+def pack_steps(steps: Sequence[Mapping[str, np.ndarray]] | Mapping[str, Sequence[np.ndarray]]) -> dict[str, np.ndarray]:
+    """Concatenate per-step observations/actions into the episode arrays of the format.
+
+    `steps` is either a list of per-step dicts (keys `STEP_KEYS`; `action_commanded` and `reward`
+    optional: they default to `action` and 0) or a dict of per-step lists with the same keys.
+    """
+    if isinstance(steps, Mapping):
+        lengths = {k: len(v) for k, v in steps.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"per-step lists have different lengths: {lengths}")
+        n = next(iter(lengths.values()))
+        steps = [{k: steps[k][t] for k in steps} for t in range(n)]
+    if len(steps) == 0:
+        raise ValueError("an episode needs at least one step")
+    missing = [k for k in ("points", "classes", "tool_pose", "pivot", "action", "state") if k not in steps[0]]
+    if missing:
+        raise ValueError(f"step dicts lack {missing}; expected keys {list(STEP_KEYS)}")
+    points = [np.asarray(s["points"], np.float32).reshape(-1, 3) for s in steps]
+    counts = np.array([len(p) for p in points], np.int64)
+    arrays = {
+        "points": np.concatenate(points, 0),
+        "classes": np.concatenate([np.asarray(s["classes"]).reshape(-1) for s in steps]).astype(np.int8),
+        "offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        "tool_pose": np.stack([np.asarray(s["tool_pose"], np.float32) for s in steps]),
+        "pivot": np.stack([np.asarray(s["pivot"], np.float32) for s in steps]),
+        "action": np.stack([np.asarray(s["action"], np.float32) for s in steps]),
+        "action_commanded": np.stack(
+            [np.asarray(s.get("action_commanded", s["action"]), np.float32) for s in steps]),
+        "state": np.stack([np.asarray(s["state"], np.float32).reshape(-1) for s in steps]),
+        "reward": np.array([float(s.get("reward", 0.0)) for s in steps], np.float32),
+    }
+    return arrays
+
+
+def validate_episode(arrays: Mapping[str, np.ndarray], num_classes: int, where: str) -> None:
+    """Raise ValueError naming `where` unless `arrays` follow the episode layout of the format."""
+    missing = [k for k in EPISODE_ARRAYS if k not in arrays]
+    if missing:
+        raise ValueError(f"{where}: missing arrays {missing} (format {FORMAT_NAME} v{FORMAT_VERSION})")
+    sizes: dict[str, int] = {}
+    for key, (_, shape) in EPISODE_ARRAYS.items():
+        a = arrays[key]
+        if a.ndim != len(shape):
+            raise ValueError(f"{where}: '{key}' has shape {a.shape}, expected {shape}")
+        for dim, want in zip(a.shape, shape):
+            if isinstance(want, int):
+                if dim != want:
+                    raise ValueError(f"{where}: '{key}' has shape {a.shape}, expected {shape}")
+            elif sizes.setdefault(want, dim) != dim:
+                raise ValueError(f"{where}: '{key}' has {want}={dim} but another array has {sizes[want]}")
+    offsets = arrays["offsets"]
+    if sizes["T+1"] != sizes["T"] + 1:
+        raise ValueError(f"{where}: 'offsets' has {sizes['T+1']} entries for {sizes['T']} steps")
+    if offsets[0] != 0 or offsets[-1] != sizes["P"] or np.any(np.diff(offsets) < 0):
+        raise ValueError(f"{where}: 'offsets' must rise from 0 to the number of points {sizes['P']}")
+    classes = arrays["classes"]
+    if classes.size and (classes.min() < 0 or classes.max() >= num_classes):
+        raise ValueError(f"{where}: 'classes' has values outside [0, {num_classes})")
+    for key in ("points", "tool_pose", "pivot", "action"):
+        if not np.all(np.isfinite(arrays[key])):
+            raise ValueError(f"{where}: '{key}' has non-finite values")
+
+
+class DatasetWriter:
+    """Writes (or continues) a dataset folder.
+
+    Args:
+        path: the folder (created if missing).
+        task: task name, e.g. "PourWater-3D".
+        class_names: segmentation classes, tool first.
+        action_dims: indices into the 6-vector that form the task's action.
+        task_config: the task's resolved configuration (JSON-serialisable).
+        versions: extra version strings recorded in the manifest.
+
+    An existing folder must have been made for the same task, classes and action dims.
+    """
+
+    def __init__(self, path: str, task: str, class_names: Sequence[str], action_dims: Sequence[int],
+                 task_config: Mapping | None = None, versions: Mapping[str, str] | None = None):
+        self.path = str(path)
+        os.makedirs(self.path, exist_ok=True)
+        manifest_path = os.path.join(self.path, MANIFEST)
+        if os.path.exists(manifest_path):
+            self.manifest = read_manifest(self.path)
+            for key, want in (("task", task), ("class_names", list(class_names)),
+                              ("action_dims", [int(d) for d in action_dims])):
+                if self.manifest[key] != want:
+                    raise ValueError(f"{manifest_path}: existing dataset has {key}={self.manifest[key]!r}, "
+                                     f"cannot continue it with {key}={want!r}")
+        else:
+            self.manifest = {
+                "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "task": task,
+                "class_names": list(class_names), "action_dims": [int(d) for d in action_dims],
+                "task_config": dict(task_config or {}), "episodes": [],
+                "counts": {"attempted": 0, "kept": 0, "failed": 0}, "failed_seeds": [],
+                "versions": {"numpy": np.__version__, "python": platform.python_version(),
+                             **dict(versions or {})},
+            }
+            self._write_manifest()
+
+    @property
+    def seeds_done(self) -> set[int]:
+        """Seeds already attempted (kept or failed): a resumed generator skips these."""
+        kept = {int(e["seed"]) for e in self.manifest["episodes"]}
+        return kept | {int(s) for s in self.manifest.get("failed_seeds", [])}
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.manifest["episodes"])
+
+    def add_episode(self, seed: int, steps, success: bool = True) -> bool:
+        """Write one kept episode (see `pack_steps` for `steps`). False if `seed` was already done."""
+        if int(seed) in self.seeds_done:
+            return False
+        arrays = pack_steps(steps)
+        index = self.num_episodes
+        name = _episode_file(index)
+        validate_episode(arrays, len(self.manifest["class_names"]), os.path.join(self.path, name))
+        _atomic_write_bytes(os.path.join(self.path, name), lambda f: np.savez_compressed(f, **arrays))
+        self.manifest["episodes"].append(
+            {"file": name, "seed": int(seed), "steps": int(len(arrays["action"])), "success": bool(success)})
+        counts = self.manifest["counts"]
+        counts["attempted"] += 1
+        counts["kept"] += 1
+        self._write_manifest()
+        return True
+
+    def add_failure(self, seed: int) -> bool:
+        """Record a demonstration that was attempted and not kept. False if `seed` was already done."""
+        if int(seed) in self.seeds_done:
+            return False
+        self.manifest.setdefault("failed_seeds", []).append(int(seed))
+        self.manifest["counts"]["attempted"] += 1
+        self.manifest["counts"]["failed"] += 1
+        self._write_manifest()
+        return True
+
+    def _write_manifest(self) -> None:
+        text = json.dumps(self.manifest, indent=1, sort_keys=True).encode()
+        _atomic_write_bytes(os.path.join(self.path, MANIFEST), lambda f: f.write(text))
+
+
+def read_manifest(path: str, task: str | None = None) -> dict:
+    """Load and validate `path/manifest.json`; ValueError naming the file on any mismatch."""
+    manifest_path = os.path.join(path, MANIFEST)
+    if not os.path.isfile(manifest_path):
+        raise FileNotFoundError(f"{manifest_path}: no dataset manifest here")
+    try:
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{manifest_path}: not valid JSON ({e})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+        got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise ValueError(f"{manifest_path}: format is {got!r}, expected {FORMAT_NAME!r}")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{manifest_path}: format_version {manifest.get('format_version')!r} is not "
+                         f"supported (this reader reads version {FORMAT_VERSION})")
+    for key in ("task", "class_names", "action_dims", "episodes", "counts"):
+        if key not in manifest:
+            raise ValueError(f"{manifest_path}: missing key {key!r}")
+    if task is not None and manifest["task"] != task:
+        raise ValueError(f"{manifest_path}: dataset is for task {manifest['task']!r}, expected {task!r}")
+    return manifest
+
+
+class DemoDataset:
+    """Reads a dataset folder. Episodes are loaded lazily and the last `cache_episodes` kept.
+
+    Args:
+        path: the folder.
+        task: if given, the manifest's task must equal it.
+        class_names: if given, the manifest's class names must equal it (same order).
+    """
+
+    def __init__(self, path: str, task: str | None = None, class_names: Sequence[str] | None = None,
+                 cache_episodes: int = 256):
+        self.path = str(path)
+        self.manifest = read_manifest(self.path, task)
+        self.class_names = list(self.manifest["class_names"])
+        self.action_dims = list(self.manifest["action_dims"])
+        self.task = self.manifest["task"]
+        if class_names is not None and list(class_names) != self.class_names:
+            raise ValueError(f"{os.path.join(self.path, MANIFEST)}: dataset classes {self.class_names} "
+                             f"differ from the expected {list(class_names)}")
+        for entry in self.manifest["episodes"]:
+            if not os.path.isfile(os.path.join(self.path, entry["file"])):
+                raise ValueError(f"{os.path.join(self.path, entry['file'])}: listed in the manifest but missing")
+        self._cache: OrderedDict[int, dict] = OrderedDict()
+        self._cache_size = cache_episodes
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.manifest["episodes"])
+
+    @property
+    def seeds(self) -> list[int]:
+        return [int(e["seed"]) for e in self.manifest["episodes"]]
+
+    def episode_length(self, i: int) -> int:
+        return int(self.manifest["episodes"][i]["steps"])
+
+    def __len__(self) -> int:
+        """Total number of steps over all episodes."""
+        return sum(self.episode_length(i) for i in range(self.num_episodes))
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        """The arrays of episode `i` (see EPISODE_ARRAYS), validated on first load."""
+        if i in self._cache:
+            self._cache.move_to_end(i)
+            return self._cache[i]
+        if not 0 <= i < self.num_episodes:
+            raise IndexError(f"episode {i} out of range [0, {self.num_episodes})")
+        entry = self.manifest["episodes"][i]
+        file = os.path.join(self.path, entry["file"])
+        try:
+            with np.load(file, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as e:  # zipfile.BadZipFile, OSError, ValueError: all mean a corrupt file
+            raise ValueError(f"{file}: cannot read episode ({type(e).__name__}: {e})") from None
+        validate_episode(arrays, len(self.class_names), file)
+        if len(arrays["action"]) != entry["steps"]:
+            raise ValueError(f"{file}: has {len(arrays['action'])} steps, manifest says {entry['steps']}")
+        self._cache[i] = arrays
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return arrays
+
+    def steps(self) -> Iterator[tuple[int, int]]:
+        """All (episode, t) pairs in order."""
+        for i in range(self.num_episodes):
+            for t in range(self.episode_length(i)):
+                yield i, t
+
+    def step(self, i: int, t: int) -> dict[str, np.ndarray]:
+        """One step: `points` (M,3) float32, `classes` (M,) int64, `tool_pose` (4,4), `pivot` (3,),
+        `action` (6,), `action_commanded` (6,), `state` (S,), `reward` ()."""
+        ep = self.episode(i)
+        lo, hi = ep["offsets"][t], ep["offsets"][t + 1]
+        return {
+            "points": ep["points"][lo:hi], "classes": ep["classes"][lo:hi].astype(np.int64),
+            "tool_pose": ep["tool_pose"][t], "pivot": ep["pivot"][t], "action": ep["action"][t],
+            "action_commanded": ep["action_commanded"][t], "state": ep["state"][t], "reward": ep["reward"][t],
+        }

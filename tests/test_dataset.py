@@ -1,0 +1,131 @@
+"""tasks.dataset: atomic writer, resume, reader validation (numpy only)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tasks.dataset import DatasetWriter, DemoDataset
+
+CLASSES = ["tool", "target", "water"]
+
+
+def _steps(rng, n_steps=3, s=4):
+    out = []
+    for t in range(n_steps):
+        m = int(rng.integers(5, 12))
+        out.append({"points": rng.standard_normal((m, 3)).astype(np.float32),
+                    "classes": rng.integers(0, 3, m), "tool_pose": np.eye(4), "pivot": rng.standard_normal(3),
+                    "action": rng.standard_normal(6) * 1e-3, "state": rng.standard_normal(s), "reward": float(t)})
+    return out
+
+
+def test_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    w = DatasetWriter(tmp_path, "PourWater-3D", CLASSES, [0, 1, 5], {"dof": 3})
+    eps = {seed: _steps(rng, n_steps=2 + seed) for seed in (3, 7)}
+    for seed, steps in eps.items():
+        assert w.add_episode(seed, steps)
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir()), "temp files left behind"
+    ds = DemoDataset(tmp_path, task="PourWater-3D", class_names=CLASSES)
+    assert ds.num_episodes == 2 and ds.seeds == [3, 7] and len(ds) == 5 + 9
+    assert ds.manifest["counts"] == {"attempted": 2, "kept": 2, "failed": 0}
+    assert list(ds.steps())[4:6] == [(0, 4), (1, 0)]
+    for i, seed in enumerate((3, 7)):
+        for t, want in enumerate(eps[seed]):
+            got = ds.step(i, t)
+            np.testing.assert_array_equal(got["points"], want["points"].astype(np.float32))
+            np.testing.assert_array_equal(got["classes"], want["classes"])
+            assert got["classes"].dtype == np.int64
+            np.testing.assert_allclose(got["action"], want["action"], rtol=1e-6)   # float32 storage
+            np.testing.assert_array_equal(got["action_commanded"], got["action"])
+            assert got["reward"] == t
+
+
+def test_dict_of_lists_and_bad_steps(tmp_path):
+    rng = np.random.default_rng(1)
+    steps = _steps(rng)
+    as_lists = {k: [s[k] for s in steps] for k in steps[0]}
+    w = DatasetWriter(tmp_path, "T", CLASSES, [0])
+    w.add_episode(0, as_lists)
+    np.testing.assert_array_equal(DemoDataset(tmp_path).step(0, 2)["points"], steps[2]["points"])
+    bad = _steps(rng)
+    bad[0]["classes"] = np.full(len(bad[0]["points"]), 5)
+    with pytest.raises(ValueError, match="classes"):
+        w.add_episode(1, bad)
+    with pytest.raises(ValueError, match="lack"):
+        w.add_episode(2, [{"points": np.zeros((2, 3))}])
+
+
+def test_resume_never_duplicates(tmp_path):
+    rng = np.random.default_rng(2)
+    w = DatasetWriter(tmp_path, "T", CLASSES, [0, 1, 5])
+    w.add_episode(0, _steps(rng))
+    w.add_failure(1)
+    w2 = DatasetWriter(tmp_path, "T", CLASSES, [0, 1, 5])
+    assert w2.seeds_done == {0, 1}
+    assert not w2.add_episode(0, _steps(rng)) and not w2.add_failure(1)
+    assert w2.add_episode(2, _steps(rng))
+    ds = DemoDataset(tmp_path)
+    assert ds.seeds == [0, 2]
+    assert ds.manifest["counts"] == {"attempted": 3, "kept": 2, "failed": 1}
+    with pytest.raises(ValueError, match="class_names"):
+        DatasetWriter(tmp_path, "T", ["a", "b"], [0, 1, 5])
+
+
+def test_killed_writer_leaves_consistent_folder(tmp_path):
+    """A writer killed mid-way (os._exit after episode 1) leaves a readable folder; resuming adds the rest."""
+    code = f"""
+import os, numpy as np, sys
+sys.path.insert(0, {os.getcwd()!r})
+from tasks.dataset import DatasetWriter
+w = DatasetWriter({str(tmp_path)!r}, "T", ["tool", "x"], [0])
+step = dict(points=np.zeros((3, 3)), classes=np.zeros(3, int), tool_pose=np.eye(4), pivot=np.zeros(3),
+            action=np.zeros(6), state=np.zeros(1))
+w.add_episode(0, [step]); os._exit(1)
+"""
+    subprocess.run([sys.executable, "-c", code], check=False)
+    assert DemoDataset(tmp_path).num_episodes == 1
+    assert "numpy" in DemoDataset(tmp_path).manifest["versions"]
+
+
+def test_refuses_other_format_version_task_and_corruption(tmp_path):
+    rng = np.random.default_rng(3)
+    DatasetWriter(tmp_path, "T", CLASSES, [0]).add_episode(0, _steps(rng))
+    manifest = tmp_path / "manifest.json"
+    good = json.loads(manifest.read_text())
+    with pytest.raises(ValueError, match="task 'T'"):
+        DemoDataset(tmp_path, task="PourWater-3D")
+    with pytest.raises(ValueError, match="differ"):
+        DemoDataset(tmp_path, class_names=["tool", "water"])
+    for change, pattern in (({"format": "softgym"}, "format is 'softgym'"), ({"format_version": 2}, "format_version 2")):
+        manifest.write_text(json.dumps({**good, **change}))
+        with pytest.raises(ValueError, match=pattern) as e:
+            DemoDataset(tmp_path)
+        assert "manifest.json" in str(e.value)
+    manifest.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        DemoDataset(tmp_path)
+    manifest.write_text(json.dumps(good))
+    (tmp_path / "episode_00000.npz").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="episode_00000.npz"):
+        DemoDataset(tmp_path).episode(0)
+    os.remove(tmp_path / "episode_00000.npz")
+    with pytest.raises(ValueError, match="missing"):
+        DemoDataset(tmp_path)
+    with pytest.raises(FileNotFoundError):
+        DemoDataset(tmp_path / "nowhere")
+
+
+def test_refuses_wrong_shapes(tmp_path):
+    rng = np.random.default_rng(4)
+    DatasetWriter(tmp_path, "T", CLASSES, [0]).add_episode(0, _steps(rng))
+    f = tmp_path / "episode_00000.npz"
+    with np.load(f) as z:
+        arrays = dict(z)
+    arrays["pivot"] = arrays["pivot"][:, :2]
+    np.savez(f, **arrays)
+    with pytest.raises(ValueError, match="'pivot' has shape"):
+        DemoDataset(tmp_path).episode(0)

@@ -1,0 +1,200 @@
+"""PointNet++ parts and networks: sizes, module tree, padding, per-cloud sampling, no-skip ablation."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+
+from tfn.networks import (Hierarchy, PointNet2Classification, PointNet2Segmentation, build_plan,
+                          collate_plans, count_parameters)
+from tfn.pointops import ball_query, farthest_point_sample, knn_weights
+
+PAPER_TREE = """\
+  (sa1_module): SAModule(
+    (conv): PointNetConv(local_nn=MLP(5, 64, 64, 128), global_nn=None)
+  )
+  (sa2_module): SAModule(
+    (conv): PointNetConv(local_nn=MLP(131, 128, 128, 256), global_nn=None)
+  )
+  (sa3_module): GlobalSAModule(
+    (nn): MLP(259, 256, 512, 1024)
+  )
+  (fp3_module): FPModule(
+    (nn): MLP(1280, 256, 256)
+  )
+  (fp2_module): FPModule(
+    (nn): MLP(384, 256, 128)
+  )
+  (fp1_module): FPModule(
+    (nn): MLP(130, 128, 128, 128)
+  )
+  (mlp): MLP(128, 128, 128, 3)"""
+
+SMALL = Hierarchy(neighbors1=16, neighbors2=16)
+
+
+def _clouds(sizes, c=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n = max(sizes)
+    pos = torch.rand(len(sizes), n, 3, generator=g) * 0.5
+    cls = torch.randint(0, c, (len(sizes), n), generator=g)
+    return pos, torch.nn.functional.one_hot(cls, c).float(), torch.tensor(sizes)
+
+
+def test_module_tree_and_parameter_count():
+    net = PointNet2Segmentation(in_features=2)
+    assert PAPER_TREE in repr(net)
+    assert 1.35e6 < count_parameters(net) < 1.45e6            # paper: "approximately 1.4M"
+    cls_net = PointNet2Classification(in_features=2, out_channels=6)
+    assert 1.35e6 < count_parameters(cls_net) < 1.5e6         # paper: "almost the same number"
+    assert "MLP(1024, 512, 256, 6)" in repr(cls_net)
+
+
+def test_output_shapes_and_bad_input():
+    pos, x, counts = _clouds([100, 70], c=3)
+    seg = PointNet2Segmentation(3, hierarchy=SMALL).eval()
+    cls = PointNet2Classification(3, hierarchy=SMALL).eval()
+    with torch.no_grad():
+        assert seg(pos, x, counts).shape == (2, 100, 3)
+        assert cls(pos, x, counts).shape == (2, 6)
+    with pytest.raises(ValueError, match="input channels"):
+        seg(pos, x[..., :2], counts)
+    with pytest.raises(ValueError, match="pos must be"):
+        seg(pos[..., :2], x, counts)
+    with pytest.raises(ValueError, match="counts"):
+        seg(pos, x, torch.tensor([101, 5]))
+
+
+def _fps_reference(pts, m):
+    idx = [0]
+    d = np.full(len(pts), np.inf)
+    for _ in range(m - 1):
+        d = np.minimum(d, ((pts - pts[idx[-1]]) ** 2).sum(1))
+        idx.append(int(d.argmax()))
+    return idx
+
+
+def test_sampling_and_neighbours_per_cloud_never_touch_padding():
+    pos, _, counts = _clouds([50, 31, 8])
+    pos[1, 31:] = 1e6                                         # padding far away: must never be picked
+    pos[2, 8:] = 0.25
+    idx, s = farthest_point_sample(pos, counts, 0.5)
+    assert s.tolist() == [25, 16, 4]                          # ceil(ratio * n) per cloud, as PyG
+    for b, n in enumerate(counts.tolist()):
+        assert idx[b, :s[b]].tolist() == _fps_reference(pos[b, :n].numpy().astype(np.float64), int(s[b]))
+        assert int(idx[b].max()) < n
+    centres = torch.stack([pos[b, idx[b]] for b in range(3)])
+    nbr = ball_query(pos, counts, centres, s, radius=0.2, k=6)
+    for b, n in enumerate(counts.tolist()):
+        p = pos[b, :n]
+        for i in range(int(s[b])):
+            d = (p - centres[b, i]).norm(dim=1)
+            inside = set(torch.nonzero(d <= 0.2).flatten().tolist())
+            got = set(nbr[b, i].tolist())
+            assert got <= inside and len(got) == min(6, len(inside))
+            assert int(nbr[b, i, 0]) == int(idx[b, i])      # nearest first: the centre itself
+            if len(inside) > 6:                               # the k nearest
+                assert max(d[list(got)]) <= sorted(d[list(inside)].tolist())[5] + 1e-7
+    kidx, w = knn_weights(centres, s, pos, counts, 3)
+    assert int(kidx[2, :8].max()) < 4 and torch.allclose(w[:, :8].sum(-1), torch.ones(3, 8))
+
+
+def test_batched_equals_alone_and_padding_is_ignored():
+    """Eval mode: a cloud in a padded batch gives its alone-output; tolerance 1e-5 for the
+    different summation order of batched matmuls."""
+    torch.manual_seed(0)
+    pos, x, counts = _clouds([120, 77, 40], c=2, seed=1)
+    pos[1, 77:] = float("nan")                                # padding is never read
+    x[1, 77:] = float("nan")
+    for net in (PointNet2Segmentation(2, hierarchy=SMALL), PointNet2Classification(2, hierarchy=SMALL)):
+        net.eval()
+        with torch.no_grad():
+            out = net(pos, x, counts)
+            assert torch.isfinite(out).all()
+            for b, n in enumerate(counts.tolist()):
+                alone = net(pos[b:b + 1, :n], x[b:b + 1, :n], counts[b:b + 1])
+                got = out[b, :n] if out.ndim == 3 else out[b]
+                torch.testing.assert_close(got, alone[0], atol=1e-5, rtol=1e-4)
+
+
+def test_cached_plan_gives_identical_result():
+    """A plan computed per cloud then collated = the plan of the batch: outputs bitwise equal."""
+    pos, x, counts = _clouds([90, 60], seed=2)
+    net = PointNet2Segmentation(2, hierarchy=SMALL).eval()
+    plans = [build_plan(pos[b:b + 1, :n], counts[b:b + 1], SMALL) for b, n in enumerate(counts.tolist())]
+    with torch.no_grad():
+        a = net(pos, x, counts)
+        b = net(pos, x, counts, collate_plans(plans))
+    assert torch.equal(a, b)
+
+
+def test_no_skip_network_gives_every_point_the_same_flow():
+    """Without skip connections all points of a cloud share one feature: equal up to float rounding (1e-6)."""
+    pos, x, counts = _clouds([80, 50], seed=3)
+    net = PointNet2Segmentation(2, hierarchy=SMALL, skip_connections=False).eval()
+    assert "MLP(1024, 256, 256)" in repr(net) and "MLP(128, 128, 128, 128)" in repr(net)
+    with torch.no_grad():
+        out = net(pos, x, counts)
+    for b, n in enumerate(counts.tolist()):
+        torch.testing.assert_close(out[b, :n], out[b, :1].expand(n, 3), atol=1e-6, rtol=1e-5)
+    skip = PointNet2Segmentation(2, hierarchy=SMALL).eval()
+    with torch.no_grad():
+        assert (skip(pos, x, counts)[0, :80].std(0) > 1e-4).all()
+
+
+def test_training_mode_batchnorm_ignores_padding():
+    """Training-mode BatchNorm statistics come from real points only: adding padding rows to a
+    batch leaves the output unchanged (1e-5: summation order)."""
+    torch.manual_seed(0)
+    pos, x, counts = _clouds([64, 64], seed=4)
+    net = PointNet2Segmentation(2, hierarchy=SMALL, dropout=0.0).train()
+    out = net(pos, x, counts)
+    pos_pad = torch.cat([pos, torch.full((2, 30, 3), 5.0)], 1)
+    x_pad = torch.cat([x, torch.ones(2, 30, 2)], 1)
+    out_pad = net(pos_pad, x_pad, counts)
+    torch.testing.assert_close(out_pad[:, :64], out, atol=1e-5, rtol=1e-4)
+
+
+def test_native_kernels_match_pytorch_reference():
+    """The C kernels give the indices of the PyTorch code (random clouds: no distance ties), and
+    interpolation weights equal to float32 rounding (1e-6)."""
+    from tfn import native, pointops
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    pos, x, counts = _clouds([300, 170], seed=5)
+    plans = {}
+    for use in (True, False):
+        pointops.USE_NATIVE = use
+        try:
+            plans[use] = build_plan(pos, counts, Hierarchy(neighbors1=32, neighbors2=16))
+        finally:
+            pointops.USE_NATIVE = True
+    for key, value in plans[True].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(value, plans[False][key], atol=1e-6, rtol=1e-5)
+        else:
+            assert torch.equal(value, plans[False][key]), key
+
+
+def test_max_over_neighbours_gradient_with_repeated_neighbours():
+    """Repeated filler neighbours (exact ties) share the gradient: each source point's total equals
+    max(dim)'s pick-one gradient."""
+    from tfn.modules import max_over_neighbours
+    from tfn.pointops import batched_gather
+    feats = torch.randn(1, 5, 4, dtype=torch.float64, requires_grad=True)
+    nbr = torch.tensor([[[0, 1, 1, 1], [2, 3, 4, 2]]])
+    for f in (max_over_neighbours, lambda h: h.max(dim=-2).values):
+        feats.grad = None
+        f(batched_gather(feats, nbr)).sum().backward()
+        if f is max_over_neighbours:
+            ours = feats.grad.clone()
+    torch.testing.assert_close(ours, feats.grad)
+
+
+def test_max_over_neighbours_gradcheck():
+    """The custom max backward (ties shared) passes gradcheck on tie-free double input."""
+    from tfn.modules import max_over_neighbours
+    x = torch.randn(2, 3, 5, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(max_over_neighbours, (x,))

@@ -1,0 +1,159 @@
+"""Policies in the env's action convention, flow labels, losses, and the overfit test."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+from scipy.spatial.transform import Rotation
+
+from tasks.dataset import DatasetWriter, DemoDataset
+from tfn.data import FlowDataset, collate, obs_to_batch
+from tfn.losses import consistency_loss, point_matching_loss
+from tfn.policies import PolicyConfig, TaskSpec, build_policy
+
+SPEC3 = TaskSpec("PourWater-3D", ["tool", "target", "water"], [0, 1, 5])
+SMALL = dict(max_points=256, neighbors1=16, neighbors2=16)
+
+
+def _tool_cloud(rng, n=60):
+    """An L-shaped box tool (metres) plus some other-class points."""
+    a = np.stack([rng.uniform(0, 0.1, n // 2), rng.uniform(0, 0.02, n // 2), rng.uniform(0, 0.02, n // 2)], 1)
+    b = np.stack([rng.uniform(0, 0.02, n // 2), rng.uniform(0, 0.1, n // 2), rng.uniform(0, 0.02, n // 2)], 1)
+    return np.concatenate([a, b])
+
+
+def _obs(rng, pivot):
+    tool = _tool_cloud(rng) + [0.3, 0.2, 0.1]
+    other = rng.uniform(0, 0.4, (40, 3))
+    return {"points": np.concatenate([tool, other]).astype(np.float32),
+            "classes": np.array([0] * len(tool) + [1] * 20 + [2] * 20), "pivot": np.asarray(pivot, np.float32)}
+
+
+def _true_flow(points, action, pivot):
+    rot = Rotation.from_rotvec(action[3:]).as_matrix()
+    return (points - pivot) @ rot.T + pivot + action[:3] - points
+
+
+def test_toolflownet_act_recovers_action_about_pivot():
+    """With the network replaced by the exact flow of a known action, act() returns that action about
+    the task's pivot, in action_dims order; 1e-5 relative to the 1e-3-sized action (float32 flow)."""
+    rng = np.random.default_rng(0)
+    pivot = np.array([0.32, 0.21, 0.11])
+    obs = _obs(rng, pivot)
+    action = np.array([2e-3, -1e-3, 0, 0, 0, 8e-3])
+    policy = build_policy(PolicyConfig(**SMALL), SPEC3)
+
+    def exact_flow(batch):
+        p = batch["pos"][0].double().numpy()
+        f = _true_flow(p, action, pivot) * policy.cfg.target_scale
+        return torch.from_numpy(f).float()[None] * batch["tool"][..., None]
+
+    policy.run_net = exact_flow
+    got = policy.act(obs)
+    assert got.shape == (3,) and got.dtype == np.float32
+    np.testing.assert_allclose(got, action[[0, 1, 5]], atol=2e-6)
+    # a full 6-DoF action survives too (all dims kept)
+    action = np.array([1e-3, 2e-3, -1e-3, 4e-3, -3e-3, 6e-3])
+    policy6 = build_policy(PolicyConfig(**SMALL), TaskSpec("PourWater-6D", SPEC3.class_names, list(range(6))))
+    policy6.run_net = lambda b: torch.from_numpy(
+        _true_flow(b["pos"][0].double().numpy(), action, pivot) * 250).float()[None]
+    np.testing.assert_allclose(policy6.act(obs), action, atol=2e-6)
+
+
+def test_directvector_act_and_bad_obs():
+    rng = np.random.default_rng(1)
+    policy = build_policy(PolicyConfig(method="directvector", **SMALL), SPEC3)
+    a = policy.act(_obs(rng, [0, 0, 0]))
+    assert a.shape == (3,) and np.isfinite(a).all()
+    with pytest.raises(ValueError, match="classes must lie"):
+        policy.act({**_obs(rng, [0, 0, 0]), "classes": np.full(100, 3)})
+    with pytest.raises(ValueError, match="lacks 'pivot'"):
+        policy.act({"points": np.zeros((3, 3)), "classes": np.zeros(3)})
+    with pytest.raises(ValueError, match="unknown method"):
+        build_policy(PolicyConfig(method="nope"), SPEC3)
+
+
+def _write_demo_dataset(path, clouds, actions, pivots):
+    w = DatasetWriter(path, "PourWater-3D", SPEC3.class_names, [0, 1, 5])
+    for i, (obs, a, piv) in enumerate(zip(clouds, actions, pivots)):
+        w.add_episode(i, [{"points": obs["points"], "classes": obs["classes"], "tool_pose": np.eye(4),
+                           "pivot": piv, "action": a, "state": np.zeros(2)}])
+    return DemoDataset(path)
+
+
+def test_flow_labels_follow_the_convention(tmp_path):
+    """Label = (exp(r)(q - pivot) + pivot + t - q) * 250 on tool points, 0 elsewhere; float32 (1e-4 scaled)."""
+    rng = np.random.default_rng(2)
+    pivot = np.array([0.3, 0.25, 0.12])
+    obs = _obs(rng, pivot)
+    action = np.array([1e-3, -2e-3, 0, 0, 0, 1e-2])
+    ds = FlowDataset(_write_demo_dataset(tmp_path, [obs], [action], [pivot]), 1000, 250.0)
+    s = ds[0]
+    tool = obs["classes"] == 0
+    want = np.where(tool[:, None], _true_flow(obs["points"].astype(np.float64), action, pivot) * 250, 0)
+    np.testing.assert_allclose(s["flow"].numpy(), want, atol=1e-4)
+    rot, t0 = s["rot_gt"].double(), s["t_gt"].double()
+    p = torch.from_numpy(obs["points"]).double()
+    torch.testing.assert_close((p @ rot.T + t0 - p)[tool].float() * 250, s["flow"][tool], atol=1e-4, rtol=0)
+    # subsampling is fixed per step (cached plans stay valid)
+    small = FlowDataset(ds.demos, 50, 250.0)
+    assert torch.equal(small[0]["pos"], small[0]["pos"]) and len(small[0]["pos"]) == 50
+
+
+def test_losses_zero_at_truth_and_tool_only():
+    """PM and consistency vanish for the true motion and ignore non-tool points."""
+    rng = np.random.default_rng(3)
+    p = torch.from_numpy(rng.standard_normal((2, 30, 3))).float()
+    rot = torch.from_numpy(Rotation.random(2, random_state=3).as_matrix()).float()
+    t = torch.randn(2, 3)
+    tool = torch.zeros(2, 30, dtype=torch.bool)
+    tool[:, :10] = True
+    flow = (p @ rot.transpose(1, 2) + t[:, None] - p) * 250
+    flow[:, 10:] = 1e3
+    assert float(point_matching_loss(p, rot, t, rot, t, tool, 250)) < 1e-4
+    assert float(consistency_loss(p, rot, t, flow, tool, 250)) < 1e-3
+    pm = point_matching_loss(p, rot, t + torch.tensor([0.01, 0, 0]), rot, t, tool, 250)
+    assert abs(float(pm) - 2.5) < 1e-4                       # 1 cm off in 250-scaled units
+
+
+def test_overfit_recovers_each_transform(tmp_path):
+    """Four clouds with known rigid flows (rotations of 2-4 degrees about tilted axes, 6-DoF): ToolFlowNet
+    fits them until the SVD action of every cloud is within 0.3 degrees / 0.3 mm of its transform
+    (about a tenth of the motion itself: clearly learnt, not chance)."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(4)
+    spec = TaskSpec("PourWater-6D", SPEC3.class_names, list(range(6)))
+    clouds, actions, pivots = [], [], []
+    for i in range(4):
+        pivot = rng.uniform(0.2, 0.3, 3)
+        clouds.append(_obs(rng, pivot))
+        axis = rng.standard_normal(3)
+        axis /= np.linalg.norm(axis)
+        actions.append(np.concatenate([rng.uniform(-3e-3, 3e-3, 3), axis * np.deg2rad(2 + i * 0.7)]))
+        pivots.append(pivot)
+    demos = _write_demo_dataset(tmp_path, clouds, actions, pivots)
+    cfg = PolicyConfig(max_points=256, neighbors1=16, neighbors2=16, dropout=0.0)
+    policy = build_policy(cfg, spec)
+    ds = FlowDataset(demos, cfg.max_points, cfg.target_scale, cfg.hierarchy)
+    batch = collate([ds[i] for i in range(len(ds))])
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    for step in range(800):
+        policy.train()
+        loss, _ = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 25 == 24:
+            policy.eval()
+            with torch.no_grad():
+                pred = policy.predict_action(batch).double()
+            gt = batch["action"].double()
+            ang = (Rotation.from_rotvec(pred[:, 3:].numpy()).inv() * Rotation.from_rotvec(gt[:, 3:].numpy())).magnitude()
+            terr = (pred[:, :3] - gt[:, :3]).norm(dim=1)
+            if np.rad2deg(ang).max() < 0.3 and float(terr.max()) < 3e-4:
+                break
+    print("overfit steps", step + 1)
+    assert np.rad2deg(ang).max() < 0.3, np.rad2deg(ang)
+    assert float(terr.max()) < 3e-4, terr

@@ -1,0 +1,146 @@
+"""tfn.train / tfn.evaluate end to end on the fake task; config and checkpoint errors; resume."""
+import json
+
+import pytest
+import torch
+
+torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+import yaml
+
+from tfn import checkpoint
+from tfn import evaluate as tfn_evaluate
+from tfn import train as tfn_train
+from tfn.config import load_config
+from tfn.policies import TaskSpec
+
+import test_tfn_fake_env  # noqa: F401  (the factory and generator below live there)
+
+
+def _config(tmp_path, run="run", **train):
+    cfg = {
+        "task": "FakePlace-3D", "protocol": "test", "run_dir": str(tmp_path / run),
+        "policy": {"max_points": 64, "neighbors1": 8, "neighbors2": 8},
+        "data": {"path": str(tmp_path / "data"), "num_demos": 3, "generator": "test_tfn_fake_env:generate"},
+        "train": {"epochs": 2, "batch_size": 16, "progress": False, **train},
+        "eval": {"every_epochs": 1, "episodes": 2, "env_factory": "test_tfn_fake_env:make"},
+    }
+    path = tmp_path / f"{run}.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return str(path)
+
+
+def test_train_then_evaluate_writes_summary(tmp_path, capsys):
+    assert tfn_train.main(["--config", _config(tmp_path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("best_success", "best_normalized_success", "mean_success", "protocol", "evaluations"):
+        assert key in summary
+    assert summary["protocol"] == "test" and len(summary["evaluations"]) == 2
+    assert summary["demonstrator_success"] == 1.0
+    run = tmp_path / "run"
+    for name in ("config.yaml", "metrics.jsonl", "latest.pt", "best.pt", "summary.json", "demonstrator.json"):
+        assert (run / name).is_file(), name
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["kind"] for x in lines] == ["train", "eval", "train", "eval"]
+    assert tfn_evaluate.main(["--checkpoint", str(run), "--episodes", "2", "--seed", "500", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["episodes"] == 2 and 0.0 <= out["success_rate"] <= 1.0 and out["seeds"] == [500, 501]
+    assert tfn_evaluate.main(["--checkpoint", str(run / "best.pt"), "--episodes", "1", "--video"]) == 0
+    assert (run / "videos" / "episode_100000.mp4").is_file()
+
+
+def test_resume_reaches_the_same_result(tmp_path, monkeypatch):
+    """Killed after epoch 2 of 3 then rerun == uninterrupted run (bitwise: same ops, same RNG states)."""
+    tfn_train.main(["--config", _config(tmp_path, "full", epochs=3)])
+    cfg_path = _config(tmp_path, "killed", epochs=3)
+    original = tfn_train.Workspace.train_epoch
+
+    def dies_in_third(self):
+        if self.epoch == 2:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", dies_in_third)
+    with pytest.raises(KeyboardInterrupt):
+        tfn_train.main(["--config", cfg_path])
+    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", original)
+    tfn_train.main(["--config", cfg_path])
+    a = checkpoint.load_raw(str(tmp_path / "full" / "latest.pt"))
+    b = checkpoint.load_raw(str(tmp_path / "killed" / "latest.pt"))
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    full = json.loads((tmp_path / "full" / "summary.json").read_text())
+    killed = json.loads((tmp_path / "killed" / "summary.json").read_text())
+    assert [e["success"] for e in full["evaluations"]] == [e["success"] for e in killed["evaluations"]]
+    epochs = [json.loads(x)["epoch"] for x in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
+    assert epochs == [1, 1, 2, 2, 3, 3]
+
+
+def test_config_errors(tmp_path):
+    path = _config(tmp_path)
+    with pytest.raises(ValueError, match="unknown config key 'train.epoch'.*epochs"):
+        load_config(path, ["train.epoch=3"])
+    with pytest.raises(ValueError, match="unknown config key 'polcy'"):
+        load_config(path, ["polcy.dropout=0"])
+    with pytest.raises(ValueError, match="must be int"):
+        load_config(path, ["train.epochs=many"])
+    with pytest.raises(ValueError, match="key=value"):
+        load_config(path, ["train.epochs"])
+    assert load_config(path, ["train.lr=1"]).train.lr == 1.0
+    with pytest.raises(SystemExit):
+        tfn_train.main(["--config", path, "bogus=1"])
+
+
+def test_checkpoint_errors(tmp_path):
+    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    run = tmp_path / "run"
+    with pytest.raises(FileNotFoundError):
+        checkpoint.load_policy(str(tmp_path / "none.pt"))
+    with pytest.raises(ValueError, match="differs in"):
+        checkpoint.load_policy(str(run / "best.pt"), TaskSpec("PourWater-3D", ["tool", "target"], [0, 1, 5]))
+    payload = checkpoint.load_raw(str(run / "best.pt"))
+    payload["config"]["policy"]["method"] = "directvector"
+    payload.pop("path")
+    torch.save(payload, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="another architecture"):
+        checkpoint.load_policy(str(tmp_path / "other.pt"))
+    torch.save({"format": "something"}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="not a tfn-checkpoint"):
+        checkpoint.load_raw(str(tmp_path / "bad.pt"))
+    # a run directory refuses a different config
+    with pytest.raises(ValueError, match="another config"):
+        tfn_train.main(["--config", _config(tmp_path, epochs=1), "policy.dropout=0.1"])
+
+
+def test_dataset_with_other_classes_is_refused(tmp_path):
+    """The env and the dataset must agree on classes and action dims."""
+    path = _config(tmp_path, epochs=1)
+    cfg = load_config(path)
+    tfn_train.ensure_dataset(cfg)
+    manifest = tmp_path / "data" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["class_names"] = ["tool", "water"]
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(ValueError, match="classes"):
+        tfn_train.main(["--config", path])
+
+
+def test_shipped_configs_load_and_name_their_protocol():
+    import glob
+    import os
+    paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "pour3d_*_*.yaml")))
+    assert len(paths) >= 4
+    for path in paths:
+        cfg = load_config(path)
+        task, method, protocol = os.path.basename(path)[:-5].split("_")
+        assert cfg.policy.method == method and cfg.protocol == protocol and cfg.task == "PourWater-3D"
+        if protocol == "paper":
+            assert (cfg.policy.max_points, cfg.policy.neighbors1, cfg.train.epochs) == (2000, 64, 500)
+            assert (cfg.eval.every_epochs, cfg.eval.episodes, len(cfg.protocol_seeds)) == (25, 25, 5)
+
+
+def test_all_seeds_aggregates(tmp_path, capsys):
+    path = _config(tmp_path, epochs=1)
+    assert tfn_train.main(["--config", path, "--all-seeds", "protocol_seeds=[0, 1]", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["seeds"] == [0, 1] and len(summary["per_seed_best_success"]) == 2
+    assert (tmp_path / "run" / "seed_1" / "summary.json").is_file()

@@ -1,0 +1,24 @@
+"""tfn: ToolFlowNet (Seita et al., CoRL 2022) and its baselines, learnt from segmented point clouds.
+
+Layers: pointops (sampling, neighbours) -> modules (PointNet++ parts) -> networks -> svd / losses
+-> policies (methods by name) -> train / evaluate (config + workspace). Units: metres, radians,
+world frame y up; actions in the convention of docs/interfaces.md.
+"""
+import os
+
+# Threads that wait at OpenMP barriers must sleep, not spin: on a shared 2-vCPU machine a spinning
+# torch thread took 20x longer per step (measured: 961 vs 46-56 ms). Only effective if tfn is
+# imported before torch initialises OpenMP; set the variable yourself to override.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from .networks import Hierarchy, PointNet2Classification, PointNet2Segmentation
+from .policies import (METHODS, DirectVectorPolicy, Policy, PolicyConfig, TaskSpec, ToolFlowNetPolicy,
+                       build_policy, register_method)
+from .svd import weighted_procrustes
+
+ToolFlowNet = ToolFlowNetPolicy
+PCLDirectVector = DirectVectorPolicy
+
+__all__ = ["ToolFlowNet", "PCLDirectVector", "ToolFlowNetPolicy", "DirectVectorPolicy", "Policy",
+           "PolicyConfig", "TaskSpec", "METHODS", "build_policy", "register_method",
+           "PointNet2Segmentation", "PointNet2Classification", "Hierarchy", "weighted_procrustes"]

@@ -1,0 +1,90 @@
+"""Checkpoints: plain dicts of tensors and builtins (`torch.save`), loaded with weights_only=True.
+
+Contents: format/version, method, task spec (task, class_names, action_dims), the resolved config,
+the model state dict and, for `latest`, everything needed to resume (optimizer, epoch, RNG states,
+evaluation history).
+"""
+from __future__ import annotations
+
+import os
+import random
+
+import numpy as np
+import torch
+
+from .config import config_from_dict
+from .policies import Policy, TaskSpec, build_policy
+
+FORMAT = "tfn-checkpoint"
+VERSION = 1
+
+
+def rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
+             "numpy_pos": int(np.random.get_state()[2]), "python": list(random.getstate()[1])}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np.random.set_state(("MT19937", np.array(state["numpy"], dtype=np.uint32), state["numpy_pos"], 0, 0.0))
+    random.setstate((3, tuple(state["python"]), None))
+
+
+def save(path: str, policy: Policy, config: dict, **extra) -> None:
+    payload = {"format": FORMAT, "version": VERSION, "method": policy.method_name,
+               "task": policy.spec.task, "class_names": list(policy.spec.class_names),
+               "action_dims": list(policy.spec.action_dims), "config": config,
+               "model": policy.state_dict(), **extra}
+    tmp = f"{path}.tmp-{os.getpid()}"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_raw(path: str) -> dict:
+    if os.path.isdir(path):
+        for name in ("best.pt", "latest.pt"):
+            if os.path.isfile(os.path.join(path, name)):
+                path = os.path.join(path, name)
+                break
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no checkpoint here")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a loadable tfn checkpoint ({type(e).__name__}: {e})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} file")
+    if payload.get("version") != VERSION:
+        raise ValueError(f"{path}: checkpoint version {payload.get('version')} (this code reads {VERSION})")
+    payload["path"] = path
+    return payload
+
+
+def _plain(v):
+    return v if isinstance(v, str) else [x if isinstance(x, str) else int(x) for x in v]
+
+
+def load_policy(path: str, expect: TaskSpec | None = None) -> tuple[Policy, dict]:
+    """Rebuild the policy of a checkpoint; with `expect`, its task/classes/action dims must match."""
+    payload = load_raw(path)
+    cfg = config_from_dict(payload["config"])
+    spec = TaskSpec(payload["task"], payload["class_names"], payload["action_dims"])
+    if expect is not None:
+        mismatch = [k for k in ("task", "class_names", "action_dims")
+                    if _plain(getattr(spec, k)) != _plain(getattr(expect, k))]
+        if mismatch:
+            raise ValueError(f"{payload['path']}: checkpoint is for task {spec} but the env is {expect} "
+                             f"(differs in {mismatch})")
+    policy = build_policy(cfg.policy, spec)
+    try:
+        policy.load_state_dict(payload["model"])
+    except RuntimeError as e:
+        raise ValueError(f"{payload['path']}: weights do not fit method {cfg.policy.method!r} with this "
+                         f"config (another architecture?): {str(e).splitlines()[0]}") from None
+    policy.eval()
+    return policy, payload

@@ -1,0 +1,154 @@
+"""Training samples from a `tasks.dataset.DemoDataset`: clouds, one-hot classes, flow labels.
+
+Per step: the cloud (world frame, metres) is subsampled to at most `max_points` points (a fixed,
+seeded choice per step so cached indices stay valid), classes become one-hot features, and the
+labels are derived from the executed action `a` about the pivot (docs/interfaces.md):
+R* = exp(a_r), t0* = pivot + a_t - R* pivot, so a point p moves to R* p + t0*; the flow label is
+(R* p + t0* - p) * scale on tool points (class 0) and 0 elsewhere.
+
+With a `Hierarchy`, each sample also carries its PointNet++ plan (sampling and neighbour indices),
+computed once and cached in memory (int16/int32), since it depends only on the cloud.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from .networks import Hierarchy, build_plan, collate_plans
+
+TOOL_CLASS = 0
+
+
+def prepare_cloud(points: np.ndarray, classes: np.ndarray, num_classes: int, max_points: int,
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and subsample one observed cloud: -> (points (M, 3) float32, classes (M,) int64)."""
+    points = np.asarray(points, dtype=np.float32)
+    classes = np.asarray(classes).astype(np.int64).reshape(-1)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (M, 3), got {points.shape}")
+    if classes.shape[0] != points.shape[0]:
+        raise ValueError(f"classes must be (M,) with M = {points.shape[0]}, got {classes.shape}")
+    if points.shape[0] == 0:
+        raise ValueError("the observed cloud is empty")
+    if classes.min() < 0 or classes.max() >= num_classes:
+        raise ValueError(f"classes must lie in [0, {num_classes}), got [{classes.min()}, {classes.max()}]")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points contain non-finite values")
+    if points.shape[0] > max_points:
+        keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
+        points, classes = points[keep], classes[keep]
+    return points, classes
+
+
+def action_motion(action: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """6-vector action about `pivot` -> (R (3, 3), t0 (3,)) float64 with q -> R q + t0."""
+    action = np.asarray(action, np.float64)
+    pivot = np.asarray(pivot, np.float64)
+    rot = Rotation.from_rotvec(action[3:]).as_matrix()
+    return rot, pivot + action[:3] - rot @ pivot
+
+
+def _compact(t: torch.Tensor) -> torch.Tensor:
+    if t.is_floating_point():
+        return t
+    return t.to(torch.int16) if (t.numel() == 0 or int(t.max()) < 2 ** 15) else t.to(torch.int32)
+
+
+class FlowDataset(torch.utils.data.Dataset):
+    """(episode, t) steps of a DemoDataset as training samples.
+
+    Args:
+        demos: the DemoDataset.
+        max_points: clouds with more points are subsampled (seeded by episode seed and t).
+        scale: target scale (250 in the paper).
+        hierarchy: if given, each sample carries its cached PointNet++ plan.
+        segmentation: the plan includes the feature propagation neighbours.
+        episodes: indices of the episodes to use (default all).
+
+    A sample: pos (M, 3), x (M, C) one-hot, tool (M,) bool, flow (M, 3) scaled label, pivot (3,),
+    action (6,) metres/radians, rot_gt (3, 3), t_gt (3,) (q -> R q + t0 in metres), plan (dict).
+    """
+
+    def __init__(self, demos, max_points: int, scale: float, hierarchy: Hierarchy | None = None,
+                 segmentation: bool = True, episodes: Sequence[int] | None = None):
+        self.demos = demos
+        self.num_classes = len(demos.class_names)
+        self.max_points, self.scale = int(max_points), float(scale)
+        self.hierarchy, self.segmentation = hierarchy, segmentation
+        episodes = range(demos.num_episodes) if episodes is None else episodes
+        self.items = [(int(i), t) for i in episodes for t in range(demos.episode_length(int(i)))]
+        self._plans: dict[int, dict] = {}
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, k: int) -> dict:
+        i, t = self.items[k]
+        step = self.demos.step(i, t)
+        seed = int(self.demos.manifest["episodes"][i]["seed"]) * 100003 + t
+        pts, cls = prepare_cloud(step["points"], step["classes"], self.num_classes, self.max_points, seed)
+        rot, t0 = action_motion(step["action"], step["pivot"])
+        tool = cls == TOOL_CLASS
+        p64 = pts.astype(np.float64)
+        flow = np.where(tool[:, None], (p64 @ rot.T + t0 - p64) * self.scale, 0.0)
+        pos = torch.from_numpy(pts)
+        sample = {
+            "pos": pos, "x": torch.nn.functional.one_hot(torch.from_numpy(cls), self.num_classes).float(),
+            "tool": torch.from_numpy(tool), "flow": torch.from_numpy(flow.astype(np.float32)),
+            "pivot": torch.from_numpy(np.asarray(step["pivot"], np.float32)),
+            "action": torch.from_numpy(np.asarray(step["action"], np.float32)),
+            "rot_gt": torch.from_numpy(rot.astype(np.float32)),
+            "t_gt": torch.from_numpy(t0.astype(np.float32)),
+        }
+        if self.hierarchy is not None:
+            if k not in self._plans:
+                plan = build_plan(pos[None], torch.tensor([len(pts)]), self.hierarchy, self.segmentation)
+                self._plans[k] = {key: _compact(v) for key, v in plan.items()}
+            sample["plan"] = self._plans[k]
+        return sample
+
+
+def collate(samples: list[dict]) -> dict:
+    """Pad a list of samples into a batch: pos (B, N, 3), x (B, N, C), tool (B, N), flow (B, N, 3),
+    counts (B,), pivot (B, 3), action (B, 6), rot_gt (B, 3, 3), t_gt (B, 3), plan (dict)."""
+    counts = torch.tensor([len(s["pos"]) for s in samples])
+    n = int(counts.max())
+
+    def pad(key):
+        rows = [s[key] for s in samples]
+        out = rows[0].new_zeros((len(rows), n) + rows[0].shape[1:])
+        for b, r in enumerate(rows):
+            out[b, :len(r)] = r
+        return out
+
+    batch = {key: pad(key) for key in ("pos", "x", "tool", "flow")}
+    batch["counts"] = counts
+    for key in ("pivot", "action", "rot_gt", "t_gt"):
+        batch[key] = torch.stack([s[key] for s in samples])
+    if "plan" in samples[0]:
+        batch["plan"] = collate_plans([s["plan"] for s in samples])
+    return batch
+
+
+def to_device(batch: dict, device) -> dict:
+    """Move every tensor of a (nested) batch dict to `device`."""
+    return {k: to_device(v, device) if isinstance(v, dict) else v.to(device, non_blocking=True)
+            for k, v in batch.items()}
+
+
+def obs_to_batch(obs: dict, num_classes: int, max_points: int) -> dict:
+    """One observation dict of the task API -> a batch of one cloud (no labels)."""
+    for key in ("points", "classes", "pivot"):
+        if key not in obs:
+            raise ValueError(f"observation lacks '{key}' (has {sorted(obs)})")
+    pts, cls = prepare_cloud(obs["points"], obs["classes"], num_classes, max_points, seed=0)
+    return {
+        "pos": torch.from_numpy(pts)[None],
+        "x": torch.nn.functional.one_hot(torch.from_numpy(cls), num_classes).float()[None],
+        "tool": torch.from_numpy(cls == TOOL_CLASS)[None],
+        "counts": torch.tensor([len(pts)]),
+        "pivot": torch.from_numpy(np.asarray(obs["pivot"], np.float32).reshape(3))[None],
+    }

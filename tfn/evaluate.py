@@ -1,0 +1,80 @@
+"""Evaluate a checkpoint by closed-loop rollouts.
+
+    python -m tfn.evaluate --checkpoint PATH [--episodes N] [--seed S] [--video] [--json]
+
+PATH is a checkpoint file or a run directory (its best.pt). Episodes use seeds S .. S + N - 1
+(default: the run's held-out evaluation seeds). `--video` writes one MP4 per episode next to the
+checkpoint (needs an env that renders `rgb_array` frames). With `--json` the last line is a JSON
+object with `success_rate` and `episodes`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from .checkpoint import load_policy, load_raw
+from .config import config_from_dict
+from .perf import tune_malloc
+from .policies import TaskSpec
+from .rollout import make_env, run_episodes, spec_field, success_rate
+
+
+def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None = None,
+             video: bool = False, progress: bool = True) -> dict:
+    payload = load_raw(checkpoint_path)
+    cfg = config_from_dict(payload["config"])
+    extra = {"render_mode": "rgb_array"} if video else {}
+    env = make_env(cfg.eval.env_factory, payload["task"], cfg.data.task_overrides, **extra)
+    info = env.unwrapped.spec_info
+    expect = TaskSpec(payload["task"], list(spec_field(info, "class_names")),
+                      [int(d) for d in spec_field(info, "action_dims")])
+    policy, _ = load_policy(payload["path"], expect)
+    n = cfg.eval.episodes if episodes is None else episodes
+    start = cfg.eval.seed_start if seed is None else seed
+    seeds = list(range(start, start + n))
+    frames: list = []
+    on_frame = frames.append if video else None
+    results = []
+    for s in seeds:
+        frames.clear()
+        results += run_episodes(env, lambda obs, info: policy.act(obs), [s], cfg.eval.max_steps, on_frame, False)
+        if video:
+            _write_video(frames, os.path.join(os.path.dirname(payload["path"]), "videos", f"episode_{s}.mp4"))
+    env.close()
+    return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
+            "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
+            "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results}
+
+
+def _write_video(frames, path: str) -> None:
+    if not frames or frames[0] is None:
+        raise ValueError("the env returned no frames from render(); --video needs render_mode='rgb_array'")
+    import imageio.v2 as imageio
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    imageio.mimwrite(path, frames, fps=10)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tfn.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--seed", type=int, default=None, help="first evaluation seed")
+    parser.add_argument("--video", action="store_true")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    tune_malloc()
+    try:
+        out = evaluate(args.checkpoint, args.episodes, args.seed, args.video)
+    except (FileNotFoundError, ValueError) as e:
+        parser.exit(2, f"error: {e}\n")
+    if args.json:
+        print(json.dumps(out, sort_keys=True))
+    else:
+        print(f"{out['method']} on {out['task']}: success {out['success_rate']:.3f} over {out['episodes']} episodes")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

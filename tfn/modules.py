@@ -1,0 +1,218 @@
+"""PointNet++ building blocks on padded batches (shapes in each docstring; B clouds, C channels).
+
+Feature tensors are (B, L, C) at every level L of the hierarchy, with per-cloud counts; rows past
+a cloud's count are padding. The MLPs are applied to real rows only, so padding never enters a
+BatchNorm statistic, a max or an interpolation. Positions are metres in the world frame.
+
+The names and reprs follow PyTorch Geometric's PointNet++ examples so the module tree prints as in
+the ToolFlowNet paper's appendix (`SAModule(conv=PointNetConv(local_nn=MLP(5, 64, 64, 128)))`).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from .pointops import batched_gather, interpolate
+
+
+class _MaxOverNeighbours(torch.autograd.Function):
+    """max over dim -2 of (..., K, C). Forward by amax (several times faster than max(dim) here);
+    the gradient is shared equally among exact ties, which only occur for the repeated filler
+    neighbours of a ball query (copies of one point), so each point gets the same total gradient
+    as with max(dim)'s pick-one rule."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = x.amax(dim=-2)
+        ctx.save_for_backward(x, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y = ctx.saved_tensors
+        mask = x == y.unsqueeze(-2)
+        # ties per (row, channel), K <= 255; summing the bool mask viewed as uint8 in uint8 avoids
+        # a full-size int conversion (measured 3 ms vs 176 ms for 8000 x 64 x 128)
+        count = mask.view(torch.uint8).sum(-2, keepdim=True, dtype=torch.uint8)
+        return torch.where(mask, (grad.unsqueeze(-2) / count).to(x.dtype), 0)
+
+
+def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
+    """(..., K, C) -> (..., C)."""
+    return _MaxOverNeighbours.apply(x) if x.requires_grad else x.amax(dim=-2)
+
+
+class MLP(nn.Module):
+    """Linear -> BatchNorm -> ReLU (-> Dropout) per layer; the last layer is plain Linear.
+
+    Args: channels [C_in, ..., C_out]; norm: BatchNorm1d on hidden layers; dropout after each
+    hidden activation. Input (..., C_in) -> (..., C_out); with `valid` (...) bool, only the True
+    rows are computed (others are 0) and only they enter the BatchNorm statistics.
+    """
+
+    def __init__(self, channels: Sequence[int], norm: bool = True, dropout: float = 0.0):
+        super().__init__()
+        self.channels = list(channels)
+        self.lins = nn.ModuleList(nn.Linear(a, b) for a, b in zip(self.channels[:-1], self.channels[1:]))
+        hidden = self.channels[1:-1]
+        self.norms = nn.ModuleList(nn.BatchNorm1d(c) for c in hidden) if norm else None
+        self.dropout = dropout
+        # activations' dtype; bfloat16 runs the matmuls on the AMX units while parameters, BatchNorm
+        # statistics and optimiser state stay float32 (set by tfn.policies via set_compute_dtype)
+        self.compute_dtype = torch.float32
+
+    def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
+        dt = self.compute_dtype
+        x = x.to(dt)
+        last = len(self.lins) - 1
+        # eval: BatchNorm (running statistics) is folded into the Linear before it, the same affine map
+        fold = not self.training
+        for i, lin in enumerate(self.lins):
+            bn = self.norms[i] if (self.norms is not None and i < last) else None
+            folded = False
+            if i > 0 or not first_applied:
+                weight, bias = lin.weight, lin.bias
+                if bn is not None and fold:
+                    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                    weight, bias = weight * scale[:, None], bn.bias - bn.running_mean * scale
+                    folded = True
+                elif bn is not None or (i == last and not last_bias):
+                    # a bias right before BatchNorm cancels exactly (batch mean in training; the
+                    # running mean, which would include it, in eval), so it is left out: the same
+                    # function, one pass less each way; the parameter stays (module tree, count)
+                    bias = None
+                x = nn.functional.linear(x, weight.to(dt), None if bias is None else bias.to(dt))
+            if i == last:
+                break
+            if bn is not None and not folded:
+                x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias,
+                                             self.training, bn.momentum, bn.eps)
+                if self.training:
+                    bn.num_batches_tracked.add_(1)
+            # in place: neither batch_norm's nor linear's backward needs its output
+            x = torch.relu_(x)
+            if self.dropout > 0:
+                x = nn.functional.dropout(x, self.dropout, self.training)
+        return x
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
+                first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
+        """`first_applied`: x is already the first Linear's output (see PointNetConv);
+        `last_bias=False`: the last Linear's bias is left for the caller to add."""
+        want = self.channels[1] if first_applied else self.channels[0]
+        if x.shape[-1] != want:
+            raise ValueError(f"{self!r} expects {want} input channels, got {x.shape[-1]}")
+        if valid is None or bool(valid.all()):
+            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias)
+            return out.reshape(x.shape[:-1] + (self.channels[-1],))
+        rows = self._rows(x[valid], first_applied, last_bias)
+        out = rows.new_zeros(x.shape[:-1] + (self.channels[-1],))
+        out[valid] = rows
+        return out
+
+    def __repr__(self) -> str:
+        return f"MLP({', '.join(str(c) for c in self.channels)})"
+
+
+class PointNetConv(nn.Module):
+    """PointNet layer: per centre i, max over neighbours j of local_nn([x_j, pos_j - pos_i]).
+
+    forward(x (B, N, C) or None, pos (B, N, 3), centres (B, S, 3), nbr (B, S, K) into N,
+    centre_valid (B, S)) -> (B, S, C_out).
+    """
+
+    def __init__(self, local_nn: MLP):
+        super().__init__()
+        self.local_nn = local_nn
+
+    # with at least this many input features, the first Linear is applied to the points before
+    # grouping: W [x_j, rel] + b = (W_x x_j)[gathered] + W_rel rel + b, the same function with the
+    # big matmul on N points instead of S * K neighbour rows
+    SPLIT_FIRST_LAYER_MIN_FEATURES = 32
+
+    def forward(self, x, pos, centres, nbr, centre_valid):
+        nn_ = self.local_nn
+        dt = nn_.compute_dtype
+        rel = (batched_gather(pos, nbr) - centres[:, :, None, :]).to(dt)      # (B, S, K, 3) fp32 diff
+        split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
+        if split:
+            w = nn_.lins[0].weight.to(dt)
+            b = None if nn_.norms is not None else nn_.lins[0].bias.to(dt)   # cancelled by BatchNorm
+            c = x.shape[-1]
+            per_point = nn.functional.linear(x.to(dt), w[:, :c])               # (B, N, C1)
+            grouped = batched_gather(per_point, nbr) + nn.functional.linear(rel, w[:, c:], b)
+        else:
+            grouped = rel if x is None else torch.cat([batched_gather(x.to(dt), nbr), rel], -1)
+        # max_k(W h_k + b) = max_k(W h_k) + b (exactly: rounding is monotonic), so the last bias is
+        # added to the S maxima instead of the S * K rows
+        bias = nn_.lins[-1].bias.to(dt)
+        if not bool(centre_valid.all()):
+            h = nn_(grouped[centre_valid], first_applied=split, last_bias=False)   # (M, K, C_out)
+            out = h.new_zeros(centre_valid.shape + (h.shape[-1],))
+            out[centre_valid] = max_over_neighbours(h) + bias
+            return out
+        return max_over_neighbours(nn_(grouped, first_applied=split, last_bias=False)) + bias
+
+    def __repr__(self) -> str:
+        return f"PointNetConv(local_nn={self.local_nn!r}, global_nn=None)"
+
+
+class SAModule(nn.Module):
+    """Set abstraction: farthest point sampling (ratio), ball query (radius r, up to k), PointNetConv.
+
+    The sampling/grouping indices come from a plan (see networks.build_plan); this module only
+    applies the learned part. forward(x (B, N, C), pos (B, N, 3), idx (B, S), nbr (B, S, K),
+    centre_valid (B, S)) -> (x' (B, S, C'), pos' (B, S, 3)).
+    """
+
+    def __init__(self, ratio: float, r: float, k: int, local_nn: MLP):
+        super().__init__()
+        self.ratio, self.r, self.k = ratio, r, k
+        self.conv = PointNetConv(local_nn)
+
+    def forward(self, x, pos, idx, nbr, centre_valid):
+        centres = batched_gather(pos, idx)
+        return self.conv(x, pos, centres, nbr, centre_valid), centres
+
+
+class GlobalSAModule(nn.Module):
+    """Global set abstraction: nn([x, pos]) on every real point, max over each cloud.
+
+    forward(x (B, N, C), pos (B, N, 3), valid (B, N)) -> (B, 1, C_out).
+    """
+
+    def __init__(self, mlp: MLP):
+        super().__init__()
+        self.nn = mlp
+
+    def forward(self, x, pos, valid):
+        h = self.nn(torch.cat([x, pos.to(x.dtype)], -1), valid)
+        h = h.masked_fill(~valid[..., None], float("-inf"))
+        return h.max(dim=1, keepdim=True).values
+
+
+class FPModule(nn.Module):
+    """Feature propagation: k-NN inverse-distance interpolation to the finer level, concatenation
+    with that level's skip features (unless `skip` is False: the no-skip ablation), then nn.
+
+    forward(x_coarse (B, S, C), x_skip (B, N, C_s) or None, valid (B, N), idx/weights (B, N, k)
+    or None when the coarse level is one global feature per cloud) -> (B, N, C_out).
+    """
+
+    def __init__(self, k: int, mlp: MLP, skip: bool = True):
+        super().__init__()
+        self.k, self.skip = k, skip
+        self.nn = mlp
+
+    def forward(self, x_coarse, x_skip, valid, idx=None, weights=None):
+        if idx is None:
+            if x_coarse.shape[1] != 1:
+                raise ValueError("FPModule without neighbour indices needs one coarse point per cloud")
+            h = x_coarse.expand(-1, valid.shape[1], -1)
+        else:
+            h = interpolate(x_coarse, idx, weights)
+        if self.skip and x_skip is not None:
+            h = torch.cat([h, x_skip.to(h.dtype)], -1)
+        return self.nn(h, valid)

@@ -1,0 +1,118 @@
+"""Policy base class and the method registry.
+
+A method is a `Policy` subclass registered under a name (`@register_method("toolflownet")`): it
+builds its network from a `PolicyConfig` and a `TaskSpec`, computes its training loss on a collated
+batch (tfn.data.collate) and predicts 6-vector actions. The trainer only uses this interface, so a
+new baseline is one small file in tfn/policies/ plus an import in tfn/policies/__init__.py.
+
+Actions are in the env's convention (docs/interfaces.md): per-inner-step SE(3) delta about the tool
+pivot, world frame, [dx, dy, dz, rx, ry, rz] (metres, radians); `act` returns the task's subset
+`action_dims`, in that order, as float32 numpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..data import obs_to_batch, to_device
+from ..networks import Hierarchy
+
+METHODS: dict[str, type["Policy"]] = {}
+
+
+def register_method(name: str):
+    def deco(cls):
+        if name in METHODS:
+            raise ValueError(f"method {name!r} registered twice")
+        cls.method_name = name
+        METHODS[name] = cls
+        return cls
+    return deco
+
+
+@dataclass
+class TaskSpec:
+    """What a policy needs to know about its task (from env.unwrapped.spec_info or a dataset)."""
+    task: str
+    class_names: list
+    action_dims: list
+
+
+@dataclass
+class PolicyConfig:
+    """Method and network settings (the `policy:` section of a config)."""
+    method: str = "toolflownet"
+    max_points: int = 2000           # clouds with more points are subsampled to this many
+    neighbors1: int = 64             # ball query neighbours, SA1 (paper/PyG: 64)
+    neighbors2: int = 64             # ball query neighbours, SA2
+    radius1: float = 0.2             # metres
+    radius2: float = 0.4             # metres
+    ratio1: float = 0.5
+    ratio2: float = 0.25
+    skip_connections: bool = True    # False: the "No Skip Conn." ablation
+    dropout: float = 0.5
+    target_scale: float = 250.0      # flows/actions are learnt in metres * target_scale
+    loss: str = "pm"                 # toolflownet: "pm" (Eq. 3) or "mse" (after SVD); directvector: "mse" or "pm"
+    consistency_weight: float = 0.1  # lambda of Eq. 4 (paper: 0.1; 0.5 best for PourWater-3D)
+    min_tool_points: int = 3         # fewer tool points: the SVD reports a degenerate cloud
+    bf16: bool = False               # bf16 autocast for the MLPs (SVD and distances stay fp32)
+
+    @property
+    def hierarchy(self) -> Hierarchy:
+        return Hierarchy(self.ratio1, self.radius1, self.neighbors1, self.ratio2, self.radius2, self.neighbors2)
+
+
+class Policy(nn.Module):
+    """Base: subclasses set `self.net` and implement `compute_loss` and `predict_action`."""
+
+    method_name = "?"
+    segmentation = True   # whether the network needs the feature propagation part of the plan
+
+    def __init__(self, cfg: PolicyConfig, spec: TaskSpec):
+        super().__init__()
+        self.cfg, self.spec = cfg, spec
+        self.num_classes = len(spec.class_names)
+        dims = list(spec.action_dims)
+        if not dims or any(d not in range(6) for d in dims) or len(set(dims)) != len(dims):
+            raise ValueError(f"action_dims must be distinct indices in 0..5, got {dims}")
+        mask = torch.zeros(6)
+        mask[dims] = 1
+        self.register_buffer("action_mask", mask, persistent=False)
+
+    def set_compute_dtype(self) -> None:
+        """bf16 activations in every MLP when cfg.bf16 (parameters, SVD, distances stay float32)."""
+        dtype = torch.bfloat16 if self.cfg.bf16 else torch.float32
+        for module in self.net.modules():
+            if hasattr(module, "compute_dtype"):
+                module.compute_dtype = dtype
+
+    def run_net(self, batch: dict) -> torch.Tensor:
+        plan = batch.get("plan")
+        if plan is None:
+            plan = self.net.plan(batch["pos"], batch["counts"])
+        return self.net(batch["pos"], batch["x"], batch["counts"], plan)
+
+    def compute_loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        raise NotImplementedError
+
+    def predict_action(self, batch: dict) -> torch.Tensor:
+        """(B, 6) float32 actions about each cloud's pivot, unscaled, unused dims zeroed."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def act(self, obs: dict) -> np.ndarray:
+        """One observation dict -> the action (len(action_dims),) float32 in the env's convention."""
+        was_training = self.training
+        self.eval()
+        try:
+            batch = obs_to_batch(obs, self.num_classes, self.cfg.max_points)
+            device = self.action_mask.device
+            if device.type != "cpu":
+                batch = to_device(batch, device)
+            action6 = self.predict_action(batch)[0].float().cpu()
+        finally:
+            self.train(was_training)
+        return action6[self.spec.action_dims].numpy().astype(np.float32)

@@ -1,0 +1,291 @@
+"""Train a policy by behavioural cloning and evaluate it by closed-loop rollouts.
+
+    python -m tfn.train --config configs/<task>_<method>_<protocol>.yaml [key=value ...] [--json]
+
+The run directory (`run_dir=PATH`) holds `config.yaml` (resolved), `metrics.jsonl` (one line per
+epoch and per evaluation), `latest.pt` (resumable state, written after every epoch), `best.pt` (the
+best evaluated snapshot), `demonstrator.json` (demonstrator success on the evaluation seeds) and
+`summary.json`. Rerunning the same command resumes from `latest.pt` and reaches the same result as an
+uninterrupted run. If the dataset folder does not exist, the task's generator makes it first.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import sys
+import time
+
+import numpy as np
+import torch
+import yaml
+
+from . import checkpoint
+from .config import Config, config_to_dict, load_config
+from .data import FlowDataset, collate, to_device
+from .policies import TaskSpec, build_policy
+from .perf import tune_malloc
+from .rollout import make_env, resolve, run_episodes, spec_field, success_rate
+
+
+def ensure_dataset(cfg: Config):
+    """Open the config's dataset, generating (or completing) it with the task's generator.
+
+    The generator is called as `generator(task_name, num_episodes, out_dir, seed, **task_overrides)`
+    and must leave a tasks.dataset folder with at least `num_episodes` kept episodes at `out_dir`.
+    """
+    from tasks.dataset import DemoDataset  # lazily: tfn imports without the tasks package
+
+    path = cfg.data.path
+    have = 0
+    if os.path.isfile(os.path.join(path, "manifest.json")):
+        have = DemoDataset(path, task=cfg.task).num_episodes
+    if have < cfg.data.num_demos:
+        generator = resolve(cfg.data.generator)
+        print(f"[tfn.train] generating {cfg.data.num_demos} demonstrations of {cfg.task} into {path} "
+              f"({have} present)", file=sys.stderr)
+        generator(cfg.task, cfg.data.num_demos, path, cfg.data.generate_seed, **cfg.data.task_overrides)
+    demos = DemoDataset(path, task=cfg.task)
+    if demos.num_episodes < cfg.data.num_demos:
+        raise ValueError(f"{path}: has {demos.num_episodes} episodes, the config asks for {cfg.data.num_demos}")
+    return demos
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Workspace:
+    """Wires dataset, policy, optimiser, evaluation and the run directory for one training seed."""
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        self.run_dir = cfg.run_dir
+        os.makedirs(self.run_dir, exist_ok=True)
+        tune_malloc()
+        if cfg.train.threads:
+            torch.set_num_threads(cfg.train.threads)
+        self.config_dict = config_to_dict(cfg)
+        self._check_or_write_config()
+        self.demos = ensure_dataset(cfg)
+        _seed_everything(cfg.train.seed)     # after generation: same init whether or not it ran
+        self.spec = TaskSpec(cfg.task, list(self.demos.class_names), list(self.demos.action_dims))
+        self.device = torch.device(cfg.train.device)
+        self.policy = build_policy(cfg.policy, self.spec).to(self.device)
+        if cfg.train.compile:
+            for mod in self.policy.net.modules():
+                if type(mod).__name__ == "MLP":
+                    mod.compile(dynamic=True)
+        self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
+        self.dataset = FlowDataset(self.demos, cfg.policy.max_points, cfg.policy.target_scale,
+                                   cfg.policy.hierarchy if cfg.train.cache_plans else None,
+                                   self.policy.segmentation, episodes=range(cfg.data.num_demos))
+        self.eval_seeds = list(range(cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.episodes))
+        overlap = set(self.eval_seeds) & set(self.demos.seeds[:cfg.data.num_demos])
+        if overlap:
+            raise ValueError(f"evaluation seeds overlap the training demonstrations' seeds: {sorted(overlap)[:10]}")
+        self.epoch = 0
+        self.history: list[dict] = []
+        self.best_success = -1.0
+
+    # --- run directory -------------------------------------------------------------------------
+    def _check_or_write_config(self) -> None:
+        path = os.path.join(self.run_dir, "config.yaml")
+        if os.path.isfile(path) and os.path.isfile(os.path.join(self.run_dir, "latest.pt")):
+            with open(path) as f:
+                old = yaml.safe_load(f)
+            if old != self.config_dict:
+                diff = sorted(k for k in set(old) | set(self.config_dict) if old.get(k) != self.config_dict.get(k))
+                raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
+                                 f"{diff}); use another run_dir")
+        with open(path, "w") as f:
+            yaml.safe_dump(self.config_dict, f, sort_keys=False)
+
+    def _log(self, record: dict) -> None:
+        with open(os.path.join(self.run_dir, "metrics.jsonl"), "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+
+    def _resume(self) -> None:
+        path = os.path.join(self.run_dir, "latest.pt")
+        if not os.path.isfile(path):
+            open(os.path.join(self.run_dir, "metrics.jsonl"), "w").close()
+            return
+        payload = checkpoint.load_raw(path)
+        self.policy.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.epoch = int(payload["epoch"])
+        self.history = list(payload["history"])
+        self.best_success = float(payload["best_success"])
+        checkpoint.set_rng_state(payload["rng"])
+        # drop metrics lines written after that checkpoint (a run killed between log and save)
+        metrics = os.path.join(self.run_dir, "metrics.jsonl")
+        if os.path.isfile(metrics):
+            with open(metrics) as f:
+                lines = [ln for ln in f if ln.strip() and json.loads(ln)["epoch"] <= self.epoch]
+            with open(metrics, "w") as f:
+                f.writelines(lines)
+        print(f"[tfn.train] resumed {self.run_dir} at epoch {self.epoch}", file=sys.stderr)
+
+    def _save(self, name: str, **extra) -> None:
+        checkpoint.save(os.path.join(self.run_dir, name), self.policy, self.config_dict, **extra)
+
+    # --- evaluation ----------------------------------------------------------------------------
+    def _env(self):
+        env = make_env(self.cfg.eval.env_factory, self.cfg.task, self.cfg.data.task_overrides)
+        info = env.unwrapped.spec_info
+        names, dims = list(spec_field(info, "class_names")), [int(d) for d in spec_field(info, "action_dims")]
+        if names != self.spec.class_names or dims != self.spec.action_dims:
+            raise ValueError(f"env {self.cfg.task} has classes {names} / action dims {dims}, the dataset "
+                             f"{self.cfg.data.path} has {self.spec.class_names} / {self.spec.action_dims}")
+        return env
+
+    def demonstrator_success(self) -> float | None:
+        if not self.cfg.eval.normalize:
+            return None
+        path = os.path.join(self.run_dir, "demonstrator.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                cached = json.load(f)
+            if cached["seeds"] == self.eval_seeds:
+                return cached["success"]
+        env = self._env()
+        demo = env.unwrapped.demonstrator()
+        results = run_episodes(env, demo, self.eval_seeds, self.cfg.eval.max_steps, progress=self.cfg.train.progress)
+        out = {"seeds": self.eval_seeds, "success": success_rate(results), "episodes": results}
+        with open(path, "w") as f:
+            json.dump(out, f)
+        env.close()
+        return out["success"]
+
+    def evaluate(self) -> dict:
+        env = self._env()
+        results = run_episodes(env, lambda obs, info: self.policy.act(obs), self.eval_seeds,
+                               self.cfg.eval.max_steps, progress=self.cfg.train.progress)
+        env.close()
+        return {"success": success_rate(results), "episodes": len(results)}
+
+    # --- training ------------------------------------------------------------------------------
+    def train_epoch(self) -> dict:
+        cfg = self.cfg.train
+        self.policy.train()
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.epoch)
+        order = torch.randperm(len(self.dataset), generator=gen).tolist()
+        batches = [order[i:i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+        if cfg.progress:
+            from tqdm import tqdm
+            batches = tqdm(batches, desc=f"epoch {self.epoch + 1}/{cfg.epochs}", leave=False)
+        sums: dict[str, float] = {}
+        for ids in batches:
+            batch = collate([self.dataset[i] for i in ids])
+            if self.device.type != "cpu":
+                batch = to_device(batch, self.device)
+            loss, metrics = self.policy.compute_loss(batch)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+            for k, v in metrics.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(ids)
+        return {k: v / len(self.dataset) for k, v in sums.items()}
+
+    def run(self) -> dict:
+        cfg = self.cfg
+        self._resume()
+        demo_success = self.demonstrator_success()
+        t_start = time.time()
+        while self.epoch < cfg.train.epochs:
+            t0 = time.time()
+            metrics = self.train_epoch()
+            self.epoch += 1
+            record = {"epoch": self.epoch, "kind": "train", "time_s": round(time.time() - t0, 3), **metrics}
+            self._log(record)
+            if self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs:
+                t1 = time.time()
+                ev = self.evaluate()
+                ev["normalized_success"] = ev["success"] / demo_success if demo_success else None
+                ev.update(epoch=self.epoch, kind="eval", time_s=round(time.time() - t1, 3))
+                self.history.append(ev)
+                self._log(ev)
+                if ev["success"] > self.best_success:
+                    self.best_success = ev["success"]
+                    self._save("best.pt", epoch=self.epoch, eval=ev)
+            self._save("latest.pt", epoch=self.epoch, optimizer=self.optimizer.state_dict(),
+                       history=self.history, best_success=self.best_success, rng=checkpoint.rng_state())
+        summary = self.summary(demo_success, time.time() - t_start)
+        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
+            json.dump(summary, f, indent=1)
+        return summary
+
+    def summary(self, demo_success, wall_s: float) -> dict:
+        succ = [h["success"] for h in self.history]
+        norm = (lambda x: x / demo_success if demo_success else None)
+        best = max(succ) if succ else None
+        mean = float(np.mean(succ)) if succ else None
+        return {
+            "protocol": self.cfg.protocol, "task": self.cfg.task, "method": self.cfg.policy.method,
+            "train_seed": self.cfg.train.seed, "run_dir": self.run_dir, "epochs": self.epoch,
+            "evaluations": self.history, "demonstrator_success": demo_success,
+            "eval_seeds": [self.eval_seeds[0], self.eval_seeds[-1]] if self.eval_seeds else [],
+            "best_success": best, "best_normalized_success": None if best is None else norm(best),
+            "best_epoch": self.history[int(np.argmax(succ))]["epoch"] if succ else None,
+            "mean_success": mean, "mean_normalized_success": None if mean is None else norm(mean),
+            "num_demos": self.cfg.data.num_demos, "train_samples": len(self.dataset),
+            "wall_s_this_invocation": round(wall_s, 1),
+        }
+
+
+def run_all_seeds(cfg: Config) -> dict:
+    """The protocol's aggregate: one run per seed in protocol_seeds (run_dir/seed_<k>); per
+    evaluation epoch the success is averaged over seeds, and the best and mean of that curve are
+    reported (paper Appendix B.2), with the standard error of the per-seed best."""
+    import copy
+
+    runs = []
+    for seed in cfg.protocol_seeds:
+        one = copy.deepcopy(cfg)
+        one.train.seed = int(seed)
+        one.run_dir = os.path.join(cfg.run_dir, f"seed_{seed}")
+        runs.append(Workspace(one).run())
+    epochs = sorted({e["epoch"] for r in runs for e in r["evaluations"]})
+    curve = [float(np.mean([next(e["success"] for e in r["evaluations"] if e["epoch"] == ep) for r in runs]))
+             for ep in epochs]
+    demo = runs[0]["demonstrator_success"]
+    norm = (lambda x: x / demo if demo else None)
+    per_seed_best = [r["best_success"] for r in runs]
+    stderr = float(np.std(per_seed_best, ddof=1) / np.sqrt(len(runs))) if len(runs) > 1 else 0.0
+    summary = {"protocol": cfg.protocol, "task": cfg.task, "method": cfg.policy.method,
+               "seeds": list(cfg.protocol_seeds), "eval_epochs": epochs, "success_curve": curve,
+               "demonstrator_success": demo, "best_success": max(curve), "best_normalized_success": norm(max(curve)),
+               "mean_success": float(np.mean(curve)), "mean_normalized_success": norm(float(np.mean(curve))),
+               "per_seed_best_success": per_seed_best, "best_success_stderr": stderr,
+               "runs": [r["run_dir"] for r in runs]}
+    with open(os.path.join(cfg.run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tfn.train", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", required=True, help="YAML config (configs/<task>_<method>_<protocol>.yaml)")
+    parser.add_argument("--json", action="store_true", help="print the summary as the last line (JSON)")
+    parser.add_argument("--all-seeds", action="store_true",
+                        help="run every seed of protocol_seeds (run_dir/seed_<k>) and aggregate")
+    parser.add_argument("overrides", nargs="*", help="key=value, e.g. train.epochs=3 run_dir=runs/x")
+    args = parser.parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.overrides)
+    except (ValueError, OSError) as e:
+        parser.error(str(e))
+    summary = run_all_seeds(cfg) if args.all_seeds else Workspace(cfg).run()
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(f"[tfn.train] {cfg.policy.method} on {cfg.task} ({cfg.protocol}): best success "
+              f"{summary['best_success']}, normalized {summary['best_normalized_success']}, run dir {cfg.run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
