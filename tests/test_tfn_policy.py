@@ -157,3 +157,24 @@ def test_overfit_recovers_each_transform(tmp_path):
     print("overfit steps", step + 1)
     assert np.rad2deg(ang).max() < 0.3, np.rad2deg(ang)
     assert float(terr.max()) < 3e-4, terr
+
+
+def test_predict_flow_hook_matches_act():
+    """predict_flow(obs) returns the cloud the network saw, its flow (ToolFlowNet) or None
+    (Direct Vector), a rigid transform, and the same action as act(obs)."""
+    import numpy as np
+    from tfn.policies import METHODS, PolicyConfig, TaskSpec
+
+    rng = np.random.default_rng(0)
+    obs = {"points": rng.normal(size=(300, 3)).astype(np.float32) * 0.05,
+           "classes": (rng.uniform(size=300) < 0.5).astype(np.int64), "pivot": np.zeros(3, np.float32)}
+    spec = TaskSpec("PourWater-3D", ["cup", "target", "water"], [0, 1, 5])
+    for method in ("toolflownet", "directvector"):
+        policy = METHODS[method](PolicyConfig(method=method, max_points=256, neighbors1=8, neighbors2=8), spec)
+        out = policy.predict_flow(obs)
+        assert out["points"].shape == (256, 3) and out["classes"].shape == (256,)
+        assert (out["flow"] is None) == (method == "directvector")
+        if out["flow"] is not None:
+            assert out["flow"].shape == (256, 3)
+        assert np.allclose(out["rotation"] @ out["rotation"].T, np.eye(3), atol=1e-5)
+        assert np.allclose(out["action"], policy.act(obs), atol=1e-6)

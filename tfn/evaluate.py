@@ -36,16 +36,33 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
     seeds = list(range(start, start + n))
     frames: list = []
     on_frame = frames.append if video else None
+    act = (lambda obs, info: policy.act(obs)) if not video else _overlaying_actor(policy, env, frames)
     results = []
     for s in seeds:
         frames.clear()
-        results += run_episodes(env, lambda obs, info: policy.act(obs), [s], cfg.eval.max_steps, on_frame, False)
+        results += run_episodes(env, act, [s], cfg.eval.max_steps, on_frame, False)
         if video:
             _write_video(frames, os.path.join(os.path.dirname(payload["path"]), "videos", f"episode_{s}.mp4"))
     env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
             "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
             "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results}
+
+
+def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
+    """act(obs, info) that also draws, on the frame of the state it acts from (the last one
+    appended by run_episodes), the cloud the policy saw, its predicted flow and the SVD's flow."""
+    from fluidsim.overlay import overlay_prediction
+
+    camera = getattr(getattr(env.unwrapped, "observer", None), "video_camera", None)
+
+    def act(obs, info):
+        prediction = policy.predict_flow(obs)
+        if camera is not None and frames and frames[-1] is not None:
+            frames[-1] = overlay_prediction(frames[-1], camera, prediction, scale=scale)
+        return prediction["action"]
+
+    return act
 
 
 def _write_video(frames, path: str) -> None:

@@ -102,6 +102,38 @@ class Policy(nn.Module):
         """(B, 6) float32 actions about each cloud's pivot, unscaled, unused dims zeroed."""
         raise NotImplementedError
 
+    def predicted_motion(self, batch: dict):
+        """-> (flow (B, N, 3) in metres per inner step or None, R (B, 3, 3), t0 (B, 3)) with
+        q -> R q + t0 in the world frame. Default: the motion of the predicted action."""
+        from ..geometry import action_to_motion
+
+        rot, t0 = action_to_motion(self.predict_action(batch), batch["pivot"])
+        return None, rot, t0
+
+    @torch.no_grad()
+    def predict_flow(self, obs: dict) -> dict:
+        """What the policy sees and predicts for one observation (for videos and the visualizer):
+        {"points" (M, 3) float32: the subsampled cloud the network saw, "classes" (M,) int64,
+        "flow" (M, 3) float32 metres per inner step before the SVD (None when the method predicts
+        no flow), "rotation" (3, 3) and "translation" (3,): q -> R q + t in the world frame,
+        "action" (len(action_dims),) float32: equal to act(obs)}."""
+        was_training = self.training
+        self.eval()
+        try:
+            batch = obs_to_batch(obs, self.num_classes, self.cfg.max_points)
+            device = self.action_mask.device
+            if device.type != "cpu":
+                batch = to_device(batch, device)
+            flow, rot, t0 = self.predicted_motion(batch)
+            action6 = self.predict_action(batch)[0].float().cpu()
+        finally:
+            self.train(was_training)
+        return {"points": batch["pos"][0].cpu().numpy().astype(np.float32),
+                "classes": batch["x"][0].argmax(-1).cpu().numpy().astype(np.int64),
+                "flow": None if flow is None else flow[0].float().cpu().numpy().astype(np.float32),
+                "rotation": rot[0].double().cpu().numpy(), "translation": t0[0].double().cpu().numpy(),
+                "action": action6[self.spec.action_dims].numpy().astype(np.float32)}
+
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         """One observation dict -> the action (len(action_dims),) float32 in the env's convention."""

@@ -49,6 +49,10 @@ class ToolFlowNetPolicy(Policy):
         return loss, {"loss": loss.detach(), "main": main.detach(), "consistency": cons.detach(),
                       "degenerate": degenerate.float().mean()}
 
+    def predicted_motion(self, batch):
+        flow, rot, t0, _ = self.flow_and_motion(batch)
+        return flow / self.cfg.target_scale, rot, t0
+
     def predict_action(self, batch):
         _, rot, t0, _ = self.flow_and_motion(batch)
         return motion_to_action(rot, t0, batch["pivot"]) * self.action_mask
