@@ -78,7 +78,7 @@ class PBFSolver:
         s = self.k["spacing"][None]
         c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
         rho, drho = 0.0, 0.0
-        for k in range(3):
+        for k in ti.static(range(3)):
             z = ti.max(dist, 0.0) + (k + 0.5) * s
             if z < h:
                 a = h * h - z * z
@@ -110,15 +110,13 @@ class PBFSolver:
                 rho += f * r
                 grad_ball = (f * dr + df * r) * off / dist
                 grad += grad_ball
-        d_lo, d_hi = p - self.lo, self.hi - p
-        for face in range(6):  # the floor and the world box's walls (a runtime loop: compact code)
-            a = face // 2
-            side = 1.0 - 2.0 * (face % 2)  # +1: lower face (normal +axis), -1: upper face
-            d = ti.select(face % 2 == 0, d_lo[a], d_hi[a])
-            if d < h:
-                r, dr = self.ghost_density(d)
-                rho += r
-                grad[a] += side * dr
+        for a in ti.static(range(3)):  # the floor and the world box's walls
+            d_lo, d_hi = p[a] - self.lo[a], self.hi[a] - p[a]
+            if ti.min(d_lo, d_hi) < h:
+                r_lo, dr_lo = self.ghost_density(d_lo)
+                r_hi, dr_hi = self.ghost_density(d_hi)
+                rho += r_lo + r_hi
+                grad[a] += dr_lo - dr_hi
         return rho, grad, grad_ball
 
     # --- collisions ------------------------------------------------------------------------------
