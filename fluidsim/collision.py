@@ -1,9 +1,11 @@
 """Motion validity: does a tool at a proposed pose intersect another tool or the floor?
 
-Exact for boxes and containers (each is a union of oriented boxes; boxes are tested pairwise by
-the separating-axis theorem), exact for spheres against boxes and spheres, and approximate
-(surface samples against the other shape's SDF) when a mesh is involved. Tasks use it to clip a
-move to its largest legal fraction. Poses are 4x4 T_world_local, metres.
+Exact for boxes and containers (each is a union of oriented boxes, tested by the separating-axis
+theorem: all parts of a shape share its rotation, so the 15 candidate axes are shared by every
+part pair and one vectorised numpy test covers them all), exact for spheres against boxes and
+spheres, and approximate (surface samples against the other shape's SDF) when a mesh is involved.
+Tasks call it several times per inner step to clip a move to its largest legal fraction, so it is
+kept to a few numpy calls. Poses are 4x4 T_world_local, metres.
 """
 from __future__ import annotations
 
@@ -15,16 +17,45 @@ from .shapes import Box, BoxContainer, OrientedBox, Shape, Sphere
 from .transforms import transform_points
 
 
+_PART_ARRAYS: dict = {}
+
+
 def _box_parts(shape: Shape) -> list[OrientedBox] | None:
     if isinstance(shape, (BoxContainer, Box)):
         return shape.parts()
     return None
 
 
+def _part_arrays(shape: Shape):
+    """(centres (P, 3), halves (P, 3)) of a box-built shape in its own frame (cached per shape)."""
+    if shape not in _PART_ARRAYS:
+        parts = shape.parts()
+        _PART_ARRAYS[shape] = (np.array([p.center for p in parts]), np.array([p.half for p in parts]))
+    return _PART_ARRAYS[shape]
+
+
+def box_parts_overlap(shape_a: Shape, pose_a, shape_b: Shape, pose_b, margin: float = 0.0) -> bool:
+    """Separating-axis test of every part of one box-built shape against every part of another."""
+    (ca, ha), (cb, hb) = _part_arrays(shape_a), _part_arrays(shape_b)
+    ra, rb = pose_a[:3, :3], pose_b[:3, :3]
+    ca = ca @ ra.T + pose_a[:3, 3]
+    cb = cb @ rb.T + pose_b[:3, 3]
+    cross = np.cross(ra.T[:, None, :], rb.T[None, :, :]).reshape(9, 3)
+    norms = np.linalg.norm(cross, axis=1)
+    keep = norms > 1e-9
+    axes = np.concatenate([ra.T, rb.T, cross[keep] / norms[keep, None]])       # (K, 3)
+    reach_a = ha @ np.abs(ra.T @ axes.T)                                         # (Pa, K)
+    reach_b = hb @ np.abs(rb.T @ axes.T)                                         # (Pb, K)
+    dist = np.abs((cb[None, :, :] - ca[:, None, :]) @ axes.T)                   # (Pa, Pb, K)
+    separated = np.any(dist >= reach_a[:, None, :] + reach_b[None, :, :] - margin, axis=2)
+    return not bool(np.all(separated))
+
+
 def obb_overlap(c1, r1, h1, c2, r2, h2, margin: float = 0.0) -> bool:
     """Separating-axis test of two oriented boxes (centre, rotation columns = axes, half extents).
 
     True when they overlap by more than `margin` (m); touching faces do not count as overlap.
+    The one-pair reference that `box_parts_overlap` vectorises.
     """
     axes = [r1[:, i] for i in range(3)] + [r2[:, i] for i in range(3)]
     for i, j in itertools.product(range(3), range(3)):
@@ -57,13 +88,7 @@ def shapes_intersect(shape_a: Shape, pose_a, shape_b: Shape, pose_b, margin: flo
         return False
     parts_a, parts_b = _box_parts(shape_a), _box_parts(shape_b)
     if parts_a is not None and parts_b is not None:
-        for pa in parts_a:
-            ca, ra = transform_points(pose_a, pa.center[None])[0], pose_a[:3, :3]
-            for pb in parts_b:
-                cb, rb = transform_points(pose_b, pb.center[None])[0], pose_b[:3, :3]
-                if obb_overlap(ca, ra, pa.half, cb, rb, pb.half, margin):
-                    return True
-        return False
+        return box_parts_overlap(shape_a, pose_a, shape_b, pose_b, margin)
     if isinstance(shape_a, Sphere) and parts_b is not None:
         return any(_sphere_box_overlap(pose_a[:3, 3], shape_a.radius, transform_points(pose_b, p.center[None])[0],
                                        pose_b[:3, :3], p.half, margin) for p in parts_b)

@@ -1,0 +1,64 @@
+"""Task configuration: YAML files in configs/tasks/, inheritance, and checked overrides.
+
+A task config is a nested dict loaded from `configs/tasks/<file>.yaml`. A file may start with
+`inherit: other.yaml` (same folder): the other file is loaded first and this one is merged over it
+(dicts merge key by key, everything else replaces). Overrides given to `tasks.make` follow the same
+rule, may use dotted keys ("scene.gap") and must name keys that exist: an unknown key raises an
+error that lists the valid ones at that level.
+"""
+from __future__ import annotations
+
+import copy
+import os
+from typing import Any, Mapping
+
+import yaml
+
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "tasks")
+
+
+def load_yaml_config(filename: str, folder: str = CONFIG_DIR) -> dict:
+    """Load `folder/filename`, resolving `inherit:` chains."""
+    path = filename if os.path.isabs(filename) else os.path.join(folder, filename)
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a task config must be a mapping, got {type(data).__name__}")
+    parent = data.pop("inherit", None)
+    if parent is None:
+        return data
+    base = load_yaml_config(parent, os.path.dirname(path))
+    return merge(base, data, strict=False, where=path)
+
+
+def merge(base: Mapping, changes: Mapping, strict: bool = True, where: str = "config") -> dict:
+    """`base` with `changes` merged over it (a new dict). strict: every key must exist in base.
+
+    A base value of None accepts any mapping (an optional section such as `start_pose`).
+    """
+    out = copy.deepcopy(dict(base))
+    for key, value in expand_dotted(changes).items():
+        if strict and key not in out:
+            raise KeyError(f"unknown key {key!r} in {where}; valid keys: {sorted(out)}")
+        if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = merge(out[key], value, strict, f"{where}.{key}")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def expand_dotted(changes: Mapping) -> dict:
+    """{"a.b": 1} -> {"a": {"b": 1}} (nested; plain keys unchanged)."""
+    out: dict[str, Any] = {}
+    for key, value in changes.items():
+        head, _, rest = str(key).partition(".")
+        if rest:
+            sub = out.setdefault(head, {})
+            if not isinstance(sub, dict):
+                raise KeyError(f"override {key!r} conflicts with a value given for {head!r}")
+            sub.update(expand_dotted({rest: value}))
+        elif isinstance(value, Mapping) and isinstance(out.get(head), dict):
+            out[head].update(value)
+        else:
+            out[head] = value
+    return out

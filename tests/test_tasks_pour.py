@@ -1,0 +1,267 @@
+"""PourWater (3D, 6D): the task API, clipping rules, demonstrator, datasets.
+
+Most tests use the smallest cups of the distribution (`SMALL`: 224..450 particles) and short
+horizons so the file runs in a few minutes on 2 CPU cores; one env per variant is shared.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import tasks
+from tasks.dataset import DemoDataset
+
+SMALL = {"scene.footprint_particles": [4, 5], "scene.column_factors": [3.5]}
+SHORT = {**SMALL, "horizon": 3}
+
+_ENVS: dict = {}
+
+
+def env_for(task: str, **overrides):
+    """One env per (task, overrides) for the whole module: a World compiles its kernels once."""
+    key = (task, json.dumps(overrides, sort_keys=True))
+    if key not in _ENVS:
+        _ENVS[key] = tasks.make(task, **overrides)
+    return _ENVS[key]
+
+
+def snapshot(env):
+    w = env.unwrapped.world
+    return w.tool_pose(0), w.particle_positions().copy(), env.unwrapped.steps
+
+
+# --- registry and config -------------------------------------------------------------------------
+def test_unknown_task_and_key_list_the_valid_ones():
+    with pytest.raises(KeyError, match="PourWater-3D"):
+        tasks.make("PourWater-2D")
+    with pytest.raises(KeyError, match="horizon"):
+        tasks.task_config("PourWater-3D", horizn=5)
+    with pytest.raises(KeyError, match="gap"):
+        tasks.task_config("PourWater-3D", **{"scene.gapp": [0.1, 0.2]})
+    cfg = tasks.task_config("PourWater-6D", **{"scene.gap": [0.1, 0.1]})
+    assert cfg["action_dims"] == [0, 1, 2, 3, 4, 5] and cfg["scene"]["gap"] == [0.1, 0.1]
+    assert cfg["scene"]["start_pose"]["tilt_y"][1] == pytest.approx(np.pi / 4)
+
+
+def test_gymnasium_ids_are_registered():
+    import gymnasium
+    env = gymnasium.make("tfn/PourWater-3D-v0", **SHORT)
+    assert env.unwrapped.spec_info["action_dims"] == [0, 1, 5]
+    assert env.unwrapped.spec_info["class_names"] == ["controlled_cup", "target_cup", "water"]
+    assert "tfn/PourWater-6D-v0" in gymnasium.registry
+
+
+# --- gymnasium conformance ---------------------------------------------------------------------------
+@pytest.mark.parametrize("task", ["PourWater-3D", "PourWater-6D"])
+def test_check_env(task):
+    from gymnasium.utils.env_checker import check_env
+    env = env_for(task, **SHORT)
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=5)
+    assert obs["state"].shape == (22,) and len(obs["points"]) <= 2000
+    assert set(np.unique(obs["classes"])) <= {0, 1, 2}
+    assert 0 <= info["fraction_in_target"] <= 1 and info["fraction_in_cup"] == 1.0
+
+
+@pytest.mark.parametrize("task", ["PourWater-3D", "PourWater-6D"])
+def test_reset_reproduces_the_scene_and_settles_the_water(task):
+    env = env_for(task, **SHORT)
+    a, _ = env.reset(seed=11)
+    pos_a = env.unwrapped.world.particle_positions().copy()
+    b, _ = env.reset(seed=11)
+    assert np.array_equal(a["points"], b["points"]) and np.array_equal(a["state"], b["state"])
+    assert np.array_equal(pos_a, env.unwrapped.world.particle_positions())
+    assert np.all(env.unwrapped.world.particles_inside(0))          # settled inside the cup
+    c, _ = env.reset(seed=12)
+    assert not np.array_equal(a["state"], c["state"])
+
+
+def test_6d_start_pose_is_random_and_legal():
+    env = env_for("PourWater-6D", **SHORT)
+    tilts = []
+    for seed in range(3):
+        env.reset(seed=seed)
+        pose = env.unwrapped.tool_pose()
+        assert env.unwrapped.world.pose_is_valid(0, pose)
+        tilts.append(np.degrees(np.arccos(np.clip(pose[1, 1], -1, 1))))
+        assert pose[1, 3] > 0.0
+    assert max(tilts) > 1.0
+
+
+# --- actions -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [np.zeros(2), np.zeros(6), np.array([0.0, np.nan, 0.0]),
+                                 np.array([np.inf, 0.0, 0.0]), [[0.0, 0.0, 0.0]]])
+def test_bad_action_raises_and_leaves_state(bad):
+    env = env_for("PourWater-3D", **SHORT)
+    env.reset(seed=1)
+    before = snapshot(env)
+    with pytest.raises(ValueError):
+        env.step(bad)
+    after = snapshot(env)
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
+
+
+def test_out_of_bounds_action_is_clipped_and_executed_delta_reported():
+    env = env_for("PourWater-3D", **SHORT)
+    env.reset(seed=1)
+    _, _, _, _, info = env.step(np.array([0.0, 0.002, 0.001], np.float32))
+    assert not info["action_clipped"] and not info["collision_clipped"]
+    # Executed = commanded when nothing clips (float32 poses: 1e-6 of a 0.002 m step).
+    np.testing.assert_allclose(info["action_executed"], [0, 0.002, 0, 0, 0, 0.001], atol=1e-6)
+    _, _, _, _, info = env.step(np.array([0.0, 0.5, -1.0], np.float32))
+    assert info["action_clipped"]
+    np.testing.assert_allclose(info["action_executed"], [0, 0.01, 0, 0, 0, -0.015], atol=1e-6)
+
+
+def test_move_into_the_target_is_clipped_and_cups_never_intersect():
+    env = env_for("PourWater-3D", **{**SMALL, "horizon": 40, "scene.gap": [0.05, 0.05]})
+    env.reset(seed=2)
+    world = env.unwrapped.world
+    clipped = False
+    for _ in range(12):                      # 12 * 8 * 0.01 m = 0.96 m of commanded +x motion
+        _, _, _, _, info = env.step(np.array([0.01, 0.0, 0.0], np.float32))
+        assert world.pose_is_valid(0, world.tool_pose(0))              # the reference test
+        clipped |= info["collision_clipped"]
+    assert clipped
+    assert info["action_executed"][0] < 0.001                          # stopped against the target
+    gap = (world.tool_pose(1)[0, 3] - world.tools[1].outer_half[0]) - (world.tool_pose(0)[0, 3] + world.tools[0].outer_half[0])
+    # Bisection resolves 2^-10 of one inner step (1e-5 m); stopping within 1 mm of contact.
+    assert 0.0 <= gap < 1e-3
+
+
+def test_vectorised_contact_test_matches_the_pairwise_reference():
+    """World.pose_is_valid (all box parts in one vectorised separating-axis test) gives the same
+    answer as testing every wall pair with the one-pair reference `obb_overlap`, on 300 poses."""
+    from fluidsim.collision import lowest_point, obb_overlap
+    from fluidsim.transforms import make_pose, transform_points
+
+    env = env_for("PourWater-3D", **SHORT)
+    env.reset(seed=3)
+    world = env.unwrapped.world
+    rng = np.random.default_rng(0)
+    target_x = world.tool_pose(1)[0, 3]
+    cup, target, target_pose = world.tools[0], world.tools[1], world.tool_pose(1)
+
+    def reference(pose):
+        if lowest_point(cup, pose) < -1e-9:
+            return False
+        for pa in cup.parts():
+            for pb in target.parts():
+                if obb_overlap(transform_points(pose, pa.center[None])[0], pose[:3, :3], pa.half,
+                               transform_points(target_pose, pb.center[None])[0], target_pose[:3, :3], pb.half):
+                    return False
+        return True
+
+    for _ in range(300):
+        pose = make_pose(rng.normal(0, 0.7, 3), rng.uniform([-0.1, -0.05, -0.2], [target_x, 0.4, 0.2]))
+        assert world.pose_is_valid(0, pose) == reference(pose)
+
+
+# --- demonstrator ----------------------------------------------------------------------------------------
+def _run_demo(env, seed):
+    demo = env.unwrapped.demonstrator()
+    obs, info = env.reset(seed=seed)
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(demo(obs, info))
+        assert reward == info["fraction_in_target"]
+        done = terminated or truncated
+    return info
+
+
+@pytest.mark.parametrize("task,seed", [("PourWater-3D", 0), ("PourWater-3D", 1), ("PourWater-6D", 0)])
+def test_demonstrator_succeeds_on_fixed_seeds(task, seed):
+    info = _run_demo(env_for(task, **SMALL), seed)
+    assert info["success"], info
+    assert info["fraction_in_target"] + info["fraction_in_cup"] + info["fraction_spilled"] == pytest.approx(1.0)
+
+
+# --- datasets ----------------------------------------------------------------------------------------------
+TRIVIAL = {**SMALL, "horizon": 3, "success_fraction": 0.0}   # every rollout "succeeds": tests the plumbing
+
+
+def test_dataset_round_trips(tmp_path):
+    out = tasks.generate_dataset("PourWater-3D", 2, str(tmp_path / "d"), seed=7, progress=False, **TRIVIAL)
+    ds = DemoDataset(out, task="PourWater-3D")
+    assert ds.num_episodes == 2 and ds.seeds == [7, 8]
+    assert ds.class_names == ["controlled_cup", "target_cup", "water"] and ds.action_dims == [0, 1, 5]
+    ep = ds.episode(0)
+    assert ep["tool_pose"].shape == (3, 4, 4) and ep["state"].shape == (3, 22) and ep["action"].shape == (3, 6)
+    # The recorded step 0 is the reset observation of that seed.
+    env = env_for("PourWater-3D", **TRIVIAL)
+    obs, _ = env.reset(seed=7)
+    step = ds.step(0, 0)
+    np.testing.assert_array_equal(step["points"], obs["points"])
+    np.testing.assert_array_equal(step["classes"], obs["classes"])
+    np.testing.assert_array_equal(step["state"], obs["state"])
+    with pytest.raises(ValueError, match="PourWater-6D"):
+        DemoDataset(out, task="PourWater-6D")
+    with pytest.raises(ValueError):
+        tasks.generate_dataset("PourWater-6D", 1, out, seed=0, progress=False, **TRIVIAL)
+
+
+def test_generation_interrupted_midway_resumes_cleanly(tmp_path, monkeypatch):
+    import tasks.generate as gen
+    out = str(tmp_path / "d")
+    real = gen.record_episode
+    calls = {"n": 0}
+
+    def crashing(env, seed, on_frame=None):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("killed after 2 episodes")
+        return real(env, seed, on_frame)
+
+    monkeypatch.setattr(gen, "record_episode", crashing)
+    with pytest.raises(KeyboardInterrupt):
+        tasks.generate_dataset("PourWater-3D", 4, out, seed=0, progress=False, **TRIVIAL)
+    assert DemoDataset(out).num_episodes == 2
+    leftovers = [f for f in os.listdir(out) if f.startswith(".")]
+    assert not leftovers
+    monkeypatch.setattr(gen, "record_episode", real)
+    tasks.generate_dataset("PourWater-3D", 4, out, seed=0, progress=False, **TRIVIAL)
+    ds = DemoDataset(out)
+    assert ds.num_episodes == 4 and ds.seeds == [0, 1, 2, 3]
+    assert ds.manifest["counts"] == {"attempted": 4, "kept": 4, "failed": 0}
+    for i in range(4):
+        ds.episode(i)
+
+
+def test_generation_killed_by_signal_resumes(tmp_path):
+    """A real kill (SIGKILL) of `python -m tasks.pour --generate` after its first episode file
+    appears (between episodes or during a write), then a rerun of the same command."""
+    import subprocess
+    import sys
+    import time
+    out = str(tmp_path / "d")
+    sets = ["--set", "horizon=3", "--set", "success_fraction=0.0", "--set", "scene.footprint_particles=[4,4]"]
+    cmd = [sys.executable, "-m", "tasks.pour", "--generate", "3", "--dof", "3", "--out", out, *sets]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not os.path.exists(os.path.join(out, "episode_00000.npz")):
+        time.sleep(0.2)
+    proc.kill()
+    proc.wait()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ds = DemoDataset(out)
+    assert ds.num_episodes == 3 and sorted(ds.seeds) == [0, 1, 2]
+    for i in range(3):
+        ds.episode(i)
+
+
+# --- observation options -------------------------------------------------------------------------------
+def test_camera_water_images_and_render_options():
+    env = tasks.make("PourWater-3D", render_mode="rgb_array",
+                     **{**SHORT, "observation.water": "camera", "observation.images": True})
+    obs, info = env.reset(seed=4)
+    assert obs["rgb"].shape == (128, 128, 3) and obs["depth"].shape == (128, 128) and obs["seg"].shape == (128, 128)
+    assert obs in env.observation_space
+    # Camera water: every water point is a back-projected fluid pixel, so at most one per pixel.
+    assert np.count_nonzero(obs["classes"] == 2) <= np.count_nonzero(obs["seg"] == 2)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (256, 256, 3)
+    with pytest.raises(KeyError, match="water"):
+        tasks.make("PourWater-3D", **{"observation.watr": "camera"})
