@@ -1,10 +1,11 @@
 """Command line of PourWater: run the demonstrator (`--demo`) or write a dataset (`--generate N`).
 
-    python -m tasks.pour --demo [--dof 3|6] [--seed S] [--episodes N] [--out DIR] [--json]
+    python -m tasks.pour --demo [--dof 3|6] [--seed S] [--episodes N] [--out DIR] [--overlay] [--json]
     python -m tasks.pour --generate N --dof 3 --out DIR [--seed S]
 
 --demo writes DIR/pourwater_<dof>d_seed<S>.mp4 per episode (the task camera's RGB view; GIF if
-MP4 cannot be written), prints each episode's success and fractions, then a summary; with --json
+MP4 cannot be written; --overlay draws the observed cloud in class colours and the executed action's
+tool flow as arrows on every frame), prints each episode's success and fractions, then a summary; with --json
 the last line is one JSON object (success_rate, episodes, seconds_per_episode, per-episode list).
 Episode i uses seed S + i.
 """
@@ -28,6 +29,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default out/demo or data/PourWater-<dof>D)")
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
     p.add_argument("--no-video", action="store_true", help="--demo: skip the videos (faster)")
+    p.add_argument("--overlay", action="store_true",
+                   help="--demo: draw the point cloud and the tool flow (x10) on the video frames")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="task config override, YAML value (e.g. scene.gap=[0.1,0.1]); repeatable")
     return p
@@ -44,7 +47,21 @@ def _overrides(items) -> dict:
     return out
 
 
-def run_demo(task: str, seed: int, episodes: int, out_dir: str | None, video: bool, overrides: dict) -> dict:
+OVERLAY_FLOW_SCALE = 10.0   # arrows drawn 10x the per-inner-step flow: ~0.08 m at PourWater's bounds
+
+
+def _overlay(frames: list, steps: list, camera) -> list:
+    """frames[t] shows the state steps[t] acted from; draw its cloud and executed flow on it."""
+    from fluidsim.overlay import overlay_step
+
+    out = list(frames)
+    for t, step in enumerate(steps):
+        out[t] = overlay_step(frames[t], camera, step, step["action"], scale=OVERLAY_FLOW_SCALE)
+    return out
+
+
+def run_demo(task: str, seed: int, episodes: int, out_dir: str | None, video: bool, overrides: dict,
+             overlay: bool = False) -> dict:
     import tasks
     from .generate import record_episode
     from .video import write_video
@@ -62,6 +79,8 @@ def run_demo(task: str, seed: int, episodes: int, out_dir: str | None, video: bo
         r = {"seed": s, "success": bool(info["success"]), "fraction_in_target": round(info["fraction_in_target"], 4),
              "fraction_in_cup": round(info["fraction_in_cup"], 4), "fraction_spilled": round(info["fraction_spilled"], 4),
              "particles": info["num_particles"], "seconds": round(seconds, 2)}
+        if frames and overlay:
+            frames = _overlay(frames, steps, env.unwrapped.observer.video_camera)
         if frames:
             r["video"] = write_video(os.path.join(out_dir, f"{task.lower().replace('-', '_')}_seed{s}.mp4"),
                                      frames, fps)
@@ -83,7 +102,8 @@ def main(argv=None) -> int:
     task = f"PourWater-{args.dof}D"
     overrides = _overrides(args.set)
     if args.demo:
-        summary = run_demo(task, args.seed, args.episodes, args.out or "out/demo", not args.no_video, overrides)
+        summary = run_demo(task, args.seed, args.episodes, args.out or "out/demo", not args.no_video, overrides,
+                           overlay=args.overlay)
         print(f"{task}: success {summary['success_rate']:.3f} over {summary['episodes']} episode(s), "
               f"{summary['seconds_per_episode']:.1f} s per episode")
         if args.json:

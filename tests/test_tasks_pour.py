@@ -265,3 +265,27 @@ def test_camera_water_images_and_render_options():
     assert frame.dtype == np.uint8 and frame.shape == (256, 256, 3)
     with pytest.raises(KeyError, match="water"):
         tasks.make("PourWater-3D", **{"observation.watr": "camera"})
+
+
+def test_demo_cli_writes_an_overlaid_video(tmp_path):
+    """`--demo --overlay` writes a video whose frames carry the ground-truth flow colour (magenta
+    arrows on the tool) that the plain video lacks."""
+    import imageio.v2 as imageio
+    from fluidsim.overlay import FLOW_COLORS
+    from tasks.pour_cli import main
+
+    def magenta_pixels(path):
+        frames = np.stack(imageio.mimread(path, memtest=False))
+        color = np.array(FLOW_COLORS["ground_truth"], int)
+        return int(np.sum(np.all(np.abs(frames.astype(int) - color) < 40, axis=-1)))
+
+    counts = {}
+    for flag in ("", "--overlay"):
+        out = tmp_path / (flag or "plain")
+        args = ["--demo", "--dof", "3", "--seed", "0", "--episodes", "1", "--out", str(out), "--set",
+                "horizon=6"] + ([flag] if flag else [])
+        assert main(args) == 0
+        videos = list(out.iterdir())
+        assert len(videos) == 1
+        counts[flag] = magenta_pixels(str(videos[0]))
+    assert counts["--overlay"] > counts[""] + 20
