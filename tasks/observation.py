@@ -16,7 +16,8 @@ from fluidsim.camera import Camera
 from fluidsim.pointcloud import CloudSpec, build_cloud
 from fluidsim.render import renderer_for
 
-OBSERVATION_KEYS = ("camera", "max_points", "water", "tool_mode", "allow_empty_tool", "images", "video_size")
+OBSERVATION_KEYS = ("camera", "video_camera", "max_points", "water", "tool_mode", "allow_empty_tool", "images",
+                    "video_size")
 
 
 class CloudSpace(spaces.Space):
@@ -69,7 +70,9 @@ class Observer:
         self.world, self.cfg = world, cfg
         self.camera = make_camera(cfg["camera"])
         size = int(cfg["video_size"])
-        self.video_camera = make_camera(cfg["camera"], size, size)
+        # Videos may use a wider view than the observation camera (which is SoftGym's and loses
+        # tall cups once lifted); without `video_camera` they use the observation camera.
+        self.video_camera = make_camera(cfg.get("video_camera") or cfg["camera"], size, size)
         self.renderer = renderer_for(world, max(size, self.camera.width), max(size, self.camera.height))
         self.spec = CloudSpec(objects=tuple(objects), max_points=int(cfg["max_points"]),
                               water_from_particles=(cfg["water"] == "particles" and water_id in objects),

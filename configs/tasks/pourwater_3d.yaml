@@ -44,6 +44,12 @@ observation:
     fov_y_deg: 45.0
     width: 128
     height: 128
+  video_camera:                    # videos: a front view that keeps a lifted 0.56 m cup in frame
+    position: [0.35, 1.05, 2.3]
+    look_at: [0.35, 0.5, 0.0]
+    fov_y_deg: 45.0
+    width: 256
+    height: 256
   max_points: 2000
   water: particles                 # "particles" (ground truth, the paper) or "camera" (depth pixels)
   tool_mode: observed              # "observed" (camera), "keypoints" or "full" (see fluidsim.pointcloud)
