@@ -11,6 +11,7 @@ pivot, world frame, [dx, dy, dz, rx, ry, rz] (metres, radians); `act` returns th
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -110,6 +111,22 @@ class Policy(nn.Module):
         rot, t0 = action_to_motion(self.predict_action(batch), batch["pivot"])
         return None, rot, t0
 
+    @contextmanager
+    def _evaluating(self):
+        """Eval mode (dropout off, BatchNorm running stats) for the block, then the mode it had."""
+        was_training = self.training
+        self.eval()
+        try:
+            yield
+        finally:
+            self.train(was_training)
+
+    def _single_batch(self, obs: dict) -> dict:
+        """One observation dict -> a batch of one cloud on the policy's device."""
+        batch = obs_to_batch(obs, self.num_classes, self.cfg.max_points)
+        device = self.action_mask.device
+        return to_device(batch, device) if device.type != "cpu" else batch
+
     @torch.no_grad()
     def predict_flow(self, obs: dict) -> dict:
         """What the policy sees and predicts for one observation (for videos and the visualizer):
@@ -117,17 +134,10 @@ class Policy(nn.Module):
         "flow" (M, 3) float32 metres per inner step before the SVD (None when the method predicts
         no flow), "rotation" (3, 3) and "translation" (3,): q -> R q + t in the world frame,
         "action" (len(action_dims),) float32: equal to act(obs)}."""
-        was_training = self.training
-        self.eval()
-        try:
-            batch = obs_to_batch(obs, self.num_classes, self.cfg.max_points)
-            device = self.action_mask.device
-            if device.type != "cpu":
-                batch = to_device(batch, device)
+        with self._evaluating():
+            batch = self._single_batch(obs)
             flow, rot, t0 = self.predicted_motion(batch)
             action6 = self.predict_action(batch)[0].float().cpu()
-        finally:
-            self.train(was_training)
         return {"points": batch["pos"][0].cpu().numpy().astype(np.float32),
                 "classes": batch["x"][0].argmax(-1).cpu().numpy().astype(np.int64),
                 "flow": None if flow is None else flow[0].float().cpu().numpy().astype(np.float32),
@@ -137,14 +147,6 @@ class Policy(nn.Module):
     @torch.no_grad()
     def act(self, obs: dict) -> np.ndarray:
         """One observation dict -> the action (len(action_dims),) float32 in the env's convention."""
-        was_training = self.training
-        self.eval()
-        try:
-            batch = obs_to_batch(obs, self.num_classes, self.cfg.max_points)
-            device = self.action_mask.device
-            if device.type != "cpu":
-                batch = to_device(batch, device)
-            action6 = self.predict_action(batch)[0].float().cpu()
-        finally:
-            self.train(was_training)
+        with self._evaluating():
+            action6 = self.predict_action(self._single_batch(obs))[0].float().cpu()
         return action6[self.spec.action_dims].numpy().astype(np.float32)
