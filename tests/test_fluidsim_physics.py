@@ -176,3 +176,41 @@ def test_determinism_bit_identical(world):
     b = _scripted_run(world)
     for u, v in zip(a, b):
         assert np.array_equal(u, v)
+
+
+def test_a_rising_tool_lifts_the_ball(world):
+    """A kinematic solid box moving up under a resting ball carries it: the ball ends on the box's
+    top face (within 0.2 spacing: contact keeps the sphere exactly out of the SDF, and the last
+    substep's gravity sinks it by at most g dt^2 ~ 0.25 mm) and has risen with it."""
+    from fluidsim import Box
+
+    world.clear()
+    s = world.cfg.spacing
+    i = world.add_tool(Box((0.06, 0.01, 0.06)), make_pose(position=(0.0, 0.01, 0.0)))
+    world.add_ball(0.03, 0.5, (0.0, 0.05, 0.0))
+    for _ in range(20):
+        world.step()
+    for k in range(50):  # 5 mm per inner step: 0.25 m up
+        world.set_tool_pose(i, make_pose(position=(0.0, 0.01 + 0.005 * (k + 1), 0.0)))
+        world.step()
+    top = world.tool_pose(i)[1, 3] + 0.01
+    assert abs(world.ball_position()[1] - 0.03 - top) < 0.2 * s
+    assert world.ball_position()[1] > 0.25
+
+
+def test_cohesion_pulls_a_sparse_blob_together():
+    """Without gravity, a blob of particles spaced 1.2 x rest spacing stays put without cohesion
+    (the unilateral density constraint never pulls) and contracts with it: the mean distance to
+    the blob's centre shrinks by more than 2% within 0.3 s."""
+    def spread(cohesion):
+        w = World(gravity=(0.0, 0.0, 0.0), cohesion=cohesion, vorticity_epsilon=0.0)
+        s = w.cfg.spacing
+        w.add_fluid_block((0.0, 0.3, 0.0), (0.12, 0.42, 0.12), spacing=1.2 * s)
+        x0 = w.particle_positions()
+        for _ in range(30):
+            w.step()
+        x = w.particle_positions()
+        return (np.linalg.norm(x - x.mean(0), axis=1).mean() / np.linalg.norm(x0 - x0.mean(0), axis=1).mean())
+
+    assert abs(spread(0.0) - 1.0) < 0.01
+    assert spread(2000.0) < 0.98
