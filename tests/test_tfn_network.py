@@ -198,3 +198,58 @@ def test_max_over_neighbours_gradcheck():
     from tfn.modules import max_over_neighbours
     x = torch.randn(2, 3, 5, 4, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(max_over_neighbours, (x,))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_native_max_over_neighbours_matches_torch_max(dtype):
+    """The C max kernel gives torch.max(dim)'s values and its pick-one gradient exactly, NaN
+    included (it propagates), for both compute dtypes."""
+    from tfn import modules, native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(37, 19, 24, generator=g).to(dtype)
+    x[5, 7, 3] = float("nan")
+    grad = torch.randn(37, 24, generator=g).to(dtype)
+    x1 = x.clone().requires_grad_()
+    y1 = modules.max_over_neighbours(x1)
+    assert modules._native_max_ok(x1)
+    y1.backward(grad)
+    x2 = x.clone().requires_grad_()
+    y2 = x2.max(dim=-2).values
+    y2.backward(grad)
+    assert torch.equal(y1.isnan(), y2.isnan()) and bool(y1.isnan()[5, 3])
+    torch.testing.assert_close(y1, y2, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(x1.grad, x2.grad, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_inference_path_equals_the_autograd_eval_path(bf16):
+    """Under no_grad in eval the network groups neighbourhoods in cache-sized blocks and caches
+    its BatchNorm-folded weights; that is the same function as eval with autograd on (float32:
+    1e-5, rounding of a different summation blocking; bf16: 2e-2 of the output scale), and the
+    cache follows a parameter update."""
+    from tfn import modules
+    torch.manual_seed(0)
+    net = PointNet2Segmentation(2, 3, SMALL)
+    for m in net.modules():
+        if isinstance(m, modules.MLP):
+            m.compute_dtype = torch.bfloat16 if bf16 else torch.float32
+    pos, x, counts = _clouds([300, 170], seed=2)
+    net.train()
+    net(pos, x, counts)                        # some non-trivial running statistics
+    net.eval()
+    old = modules.PointNetConv.INFERENCE_BLOCK_ROWS
+    modules.PointNetConv.INFERENCE_BLOCK_ROWS = 100          # several blocks per cloud
+    try:
+        for _ in range(2):
+            with torch.no_grad():
+                fast = net(pos, x, counts)
+            reference = net(pos, x, counts).detach()
+            tol = 2e-2 * float(reference.abs().max()) if bf16 else 1e-5
+            torch.testing.assert_close(fast, reference, atol=tol, rtol=0)
+            with torch.no_grad():                # an optimiser-like in-place update
+                for p in net.parameters():
+                    p.mul_(1.01)
+    finally:
+        modules.PointNetConv.INFERENCE_BLOCK_ROWS = old

@@ -14,23 +14,41 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from . import native
 from .pointops import batched_gather, interpolate
 
 
 class _MaxOverNeighbours(torch.autograd.Function):
-    """max over dim -2 of (..., K, C). Forward by amax (several times faster than max(dim) here);
-    the gradient is shared equally among exact ties, which only occur for the repeated filler
-    neighbours of a ball query (copies of one point), so each point gets the same total gradient
-    as with max(dim)'s pick-one rule."""
+    """max over dim -2 of (..., K, C), K <= 255, with max(dim)'s gradient rule: each (row, channel)
+    sends its gradient to the first neighbour attaining the maximum.
+
+    With tfn.native (float32/bfloat16 on the CPU) one pass computes the maxima and a uint8 argmax,
+    and the backward writes the sparse gradient in one pass: ~10x cheaper than PyTorch's
+    max(dim) or an amax + equality-mask backward on the (B*S, K, C) activations, which were a third
+    of the training step. Elsewhere: amax forward and the mask backward (ties share equally; for
+    the repeated filler neighbours of a ball query, copies of one point, each point then gets the
+    same total gradient as with the pick-one rule)."""
 
     @staticmethod
     def forward(ctx, x):
+        k = x.shape[-2]
+        if _native_max_ok(x):
+            y, arg = native.max_over_k(x.reshape(-1, k, x.shape[-1]))
+            ctx.save_for_backward(arg)
+            ctx.native, ctx.shape, ctx.dtype = True, x.shape, x.dtype
+            return y.reshape(x.shape[:-2] + x.shape[-1:])
         y = x.amax(dim=-2)
         ctx.save_for_backward(x, y)
+        ctx.native = False
         return y
 
     @staticmethod
     def backward(ctx, grad):
+        if ctx.native:
+            (arg,) = ctx.saved_tensors
+            shape = ctx.shape
+            g = native.max_over_k_backward(grad.reshape(-1, shape[-1]).to(ctx.dtype), arg, shape[-2])
+            return g.reshape(shape)
         x, y = ctx.saved_tensors
         mask = x == y.unsqueeze(-2)
         # ties per (row, channel), K <= 255; summing the bool mask viewed as uint8 in uint8 avoids
@@ -39,9 +57,31 @@ class _MaxOverNeighbours(torch.autograd.Function):
         return torch.where(mask, (grad.unsqueeze(-2) / count).to(x.dtype), 0)
 
 
+def _native_max_ok(x: torch.Tensor) -> bool:
+    return (USE_NATIVE_MAX and x.device.type == "cpu" and x.is_contiguous() and x.shape[-2] <= 255
+            and x.shape[-1] <= native.MAX_OVER_K_CHANNELS
+            and str(x.dtype).split(".")[-1] in native.MAX_OVER_K_DTYPES and native.library() is not None)
+
+
+# use the C kernel of tfn.native for max over neighbours when it builds (set False to force PyTorch)
+USE_NATIVE_MAX = True
+
+
 def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
     """(..., K, C) -> (..., C)."""
-    return _MaxOverNeighbours.apply(x) if x.requires_grad else x.amax(dim=-2)
+    if not x.requires_grad:
+        return x.amax(dim=-2)
+    return _MaxOverNeighbours.apply(x)
+
+
+def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Training-mode dropout: zero each element with probability p, scale the rest by 1 / (1 - p).
+    The same distribution as nn.functional.dropout; its keep mask comes from torch.rand (the global
+    torch generator) instead of bernoulli_, which is ~3x slower on this CPU (72 vs 24 ms for 6M)."""
+    if not 0 <= p < 1:
+        raise ValueError(f"dropout probability must be in [0, 1), got {p}")
+    keep = torch.rand(x.shape, device=x.device) >= p
+    return x * keep.to(x.dtype).mul_(1.0 / (1.0 - p))
 
 
 class MLP(nn.Module):
@@ -62,39 +102,57 @@ class MLP(nn.Module):
         # activations' dtype; bfloat16 runs the matmuls on the AMX units while parameters, BatchNorm
         # statistics and optimiser state stay float32 (set by tfn.policies via set_compute_dtype)
         self.compute_dtype = torch.float32
+        self._eval_cache = None
 
-    def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
-        dt = self.compute_dtype
-        x = x.to(dt)
-        last = len(self.lins) - 1
-        # eval: BatchNorm (running statistics) is folded into the Linear before it, the same affine map
+    def _layers(self, first_applied: bool, last_bias: bool) -> list:
+        """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in the
+        compute dtype. Eval: BatchNorm (running statistics) is folded into the Linear before it,
+        the same affine map. Under no_grad in eval the result is cached until a parameter or
+        statistic changes (tensor versions: an optimiser step or load_state_dict bumps them)."""
         fold = not self.training
+        cacheable = fold and not torch.is_grad_enabled()
+        if cacheable:
+            state = list(self.parameters()) + list(self.buffers())
+            key = (self.compute_dtype, first_applied, last_bias,
+                   tuple((t.data_ptr(), t._version) for t in state))
+            if self._eval_cache is not None and self._eval_cache[0] == key:
+                return self._eval_cache[1]
+        dt, last, layers = self.compute_dtype, len(self.lins) - 1, []
         for i, lin in enumerate(self.lins):
             bn = self.norms[i] if (self.norms is not None and i < last) else None
-            folded = False
+            weight, bias = lin.weight, lin.bias
+            if bn is not None and fold and not (i == 0 and first_applied):
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                weight, bias = weight * scale[:, None], bn.bias - bn.running_mean * scale
+                bn = None
+            elif bn is not None or (i == last and not last_bias):
+                # a bias right before BatchNorm cancels exactly (batch mean in training; the
+                # running mean, which would include it, in eval), so it is left out: the same
+                # function, one pass less each way; the parameter stays (module tree, count)
+                bias = None
+            layers.append((weight.to(dt), None if bias is None else bias.to(dt), bn))
+        if cacheable:
+            self._eval_cache = (key, layers)
+        return layers
+
+    def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
+        x = x.to(self.compute_dtype)
+        layers = self._layers(first_applied, last_bias)
+        last = len(layers) - 1
+        for i, (weight, bias, bn) in enumerate(layers):
             if i > 0 or not first_applied:
-                weight, bias = lin.weight, lin.bias
-                if bn is not None and fold:
-                    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-                    weight, bias = weight * scale[:, None], bn.bias - bn.running_mean * scale
-                    folded = True
-                elif bn is not None or (i == last and not last_bias):
-                    # a bias right before BatchNorm cancels exactly (batch mean in training; the
-                    # running mean, which would include it, in eval), so it is left out: the same
-                    # function, one pass less each way; the parameter stays (module tree, count)
-                    bias = None
-                x = nn.functional.linear(x, weight.to(dt), None if bias is None else bias.to(dt))
+                x = nn.functional.linear(x, weight, bias)
             if i == last:
                 break
-            if bn is not None and not folded:
+            if bn is not None:
                 x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias,
                                              self.training, bn.momentum, bn.eps)
                 if self.training:
                     bn.num_batches_tracked.add_(1)
             # in place: neither batch_norm's nor linear's backward needs its output
             x = torch.relu_(x)
-            if self.dropout > 0:
-                x = nn.functional.dropout(x, self.dropout, self.training)
+            if self.dropout > 0 and self.training:
+                x = dropout(x, self.dropout)
         return x
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
@@ -132,28 +190,59 @@ class PointNetConv(nn.Module):
     # big matmul on N points instead of S * K neighbour rows
     SPLIT_FIRST_LAYER_MIN_FEATURES = 32
 
+    # inference processes this many grouped rows (centres x neighbours) at a time, so that each
+    # block's activations stay in the cache (exact: eval rows are independent; ~2x faster here)
+    INFERENCE_BLOCK_ROWS = 16384
+
     def forward(self, x, pos, centres, nbr, centre_valid):
         nn_ = self.local_nn
         dt = nn_.compute_dtype
-        rel = (batched_gather(pos, nbr) - centres[:, :, None, :]).to(dt)      # (B, S, K, 3) fp32 diff
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
         if split:
-            w = nn_.lins[0].weight.to(dt)
-            b = None if nn_.norms is not None else nn_.lins[0].bias.to(dt)   # cancelled by BatchNorm
             c = x.shape[-1]
-            per_point = nn.functional.linear(x.to(dt), w[:, :c])               # (B, N, C1)
-            grouped = batched_gather(per_point, nbr) + nn.functional.linear(rel, w[:, c:], b)
+            feats = nn.functional.linear(x.to(dt), nn_.lins[0].weight[:, :c].to(dt))   # (B, N, C1)
         else:
-            grouped = rel if x is None else torch.cat([batched_gather(x.to(dt), nbr), rel], -1)
+            feats = None if x is None else x.to(dt)
         # max_k(W h_k + b) = max_k(W h_k) + b (exactly: rounding is monotonic), so the last bias is
         # added to the S maxima instead of the S * K rows
         bias = nn_.lins[-1].bias.to(dt)
+        if not nn_.training and not torch.is_grad_enabled():
+            return self._blocked_inference(feats, pos, centres, nbr, centre_valid, split, bias)
+        grouped = self._group(feats, pos, centres, nbr, split)
         if not bool(centre_valid.all()):
             h = nn_(grouped[centre_valid], first_applied=split, last_bias=False)   # (M, K, C_out)
             out = h.new_zeros(centre_valid.shape + (h.shape[-1],))
             out[centre_valid] = max_over_neighbours(h) + bias
             return out
         return max_over_neighbours(nn_(grouped, first_applied=split, last_bias=False)) + bias
+
+    def _group(self, feats, pos, centres, nbr, split):
+        """-> (B, S, K, C) MLP input rows [x_j, pos_j - c_i] (with `split`: the first Linear's
+        output, feats being the per-point part W_x x_j)."""
+        nn_ = self.local_nn
+        dt = nn_.compute_dtype
+        rel = (batched_gather(pos, nbr) - centres[:, :, None, :]).to(dt)      # (B, S, K, 3) fp32 diff
+        if split:
+            w_rel = nn_.lins[0].weight[:, -3:].to(dt)
+            b = None if nn_.norms is not None else nn_.lins[0].bias.to(dt)   # cancelled by BatchNorm
+            return batched_gather(feats, nbr) + nn.functional.linear(rel, w_rel, b)
+        return rel if feats is None else torch.cat([batched_gather(feats, nbr), rel], -1)
+
+    def _blocked_inference(self, feats, pos, centres, nbr, centre_valid, split, bias):
+        b, s, k = nbr.shape
+        n = pos.shape[1]
+        flat_nbr = (nbr + (torch.arange(b, device=nbr.device) * n)[:, None, None]).reshape(1, b * s, k)
+        flat_pos, flat_centres = pos.reshape(1, b * n, 3), centres.reshape(1, b * s, 3)
+        flat_feats = None if feats is None else feats.reshape(1, b * n, feats.shape[-1])
+        rows = centre_valid.reshape(-1).nonzero().squeeze(1)
+        out = torch.zeros(b * s, self.local_nn.channels[-1], dtype=bias.dtype, device=pos.device)
+        step = max(1, self.INFERENCE_BLOCK_ROWS // k)
+        for lo in range(0, len(rows), step):
+            sel = rows[lo:lo + step]
+            grouped = self._group(flat_feats, flat_pos, flat_centres[:, sel], flat_nbr[:, sel], split)
+            h = self.local_nn(grouped[0], first_applied=split, last_bias=False)     # (M, K, C_out)
+            out[sel] = h.amax(dim=-2) + bias
+        return out.reshape(b, s, -1)
 
     def __repr__(self) -> str:
         return f"PointNetConv(local_nn={self.local_nn!r}, global_nn=None)"

@@ -22,62 +22,166 @@ _SOURCE = r"""
 #include <stdint.h>
 #include <stdlib.h>
 #include <math.h>
+#include <string.h>
 
-static inline float sqd(const float *a, const float *b) {
-    float dx = a[0] - b[0], dy = a[1] - b[1], dz = a[2] - b[2];
-    float s = dx * dx;
-    s = s + dy * dy;
-    s = s + dz * dz;
-    return s;
+/* positions (n, 3) -> three coordinate arrays (vectorisable distance loops) */
+static float *soa(const float *pos, int64_t n) {
+    float *c = (float *)malloc(sizeof(float) * 3 * (n ? n : 1));
+    for (int64_t i = 0; i < n; i++) { c[i] = pos[3 * i]; c[n + i] = pos[3 * i + 1]; c[2 * n + i] = pos[3 * i + 2]; }
+    return c;
 }
 
-/* farthest point sampling from index 0: out[0..m) */
+/* d[i] = squared distance of point i to p, summed x, y, z in order as sqd() */
+static inline void sq_dists(const float *c, int64_t n, const float *p, float *d) {
+    const float *x = c, *y = c + n, *z = c + 2 * n;
+    for (int64_t i = 0; i < n; i++) {
+        float dx = x[i] - p[0], dy = y[i] - p[1], dz = z[i] - p[2];
+        float s = dx * dx;
+        s = s + dy * dy;
+        s = s + dz * dz;
+        d[i] = s;
+    }
+}
+
+/* farthest point sampling from index 0: out[0..m) (ties: the lower index) */
 void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
-    float *dist = (float *)malloc(sizeof(float) * n);
+    float *c = soa(pos, n);
+    float *dist = (float *)malloc(sizeof(float) * n), *d = (float *)malloc(sizeof(float) * n);
     for (int64_t i = 0; i < n; i++) dist[i] = INFINITY;
     int64_t last = 0;
     out[0] = 0;
     for (int64_t s = 1; s < m; s++) {
-        const float *p = pos + 3 * last;
+        float p[3] = {pos[3 * last], pos[3 * last + 1], pos[3 * last + 2]};
+        sq_dists(c, n, p, d);
         float best = -1.0f;
-        int64_t arg = 0;
         for (int64_t i = 0; i < n; i++) {
-            float d = sqd(pos + 3 * i, p);
-            if (d < dist[i]) dist[i] = d;
-            if (dist[i] > best) { best = dist[i]; arg = i; }
+            float v = d[i] < dist[i] ? d[i] : dist[i];
+            dist[i] = v;
+            best = v > best ? v : best;
         }
+        int64_t arg = 0;
+        while (dist[arg] != best) arg++;          /* the first index attaining the maximum */
         last = arg;
         out[s] = last;
     }
-    free(dist);
+    free(c); free(dist); free(d);
 }
 
-/* keep the k smallest (d, index) pairs in a sorted buffer (insertion; k is small) */
-static inline void push(float *bd, int64_t *bi, int64_t *cnt, int64_t k, float d, int64_t i) {
-    int64_t c = *cnt;
-    if (c == k && !(d < bd[c - 1])) return;      /* equal distance: the lower index (earlier) wins */
-    int64_t j = (c < k) ? c : k - 1;
-    while (j > 0 && d < bd[j - 1]) { bd[j] = bd[j - 1]; bi[j] = bi[j - 1]; j--; }
-    bd[j] = d; bi[j] = i;
-    if (c < k) *cnt = c + 1;
-}
+typedef struct { float d; int64_t i; } cand_t;
+/* the total order of neighbours: distance, then the lower index */
+static inline int cand_less(cand_t a, cand_t b) { return a.d < b.d || (a.d == b.d && a.i < b.i); }
 
-/* for each of s queries: the k nearest of n points with d2 <= r2 (r2 < 0: no radius);
-   out_i (s, k), out_d (s, k) (missing: index of the nearest found, distance INFINITY) */
-void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2, int64_t k,
-             int64_t *out_i, float *out_d) {
-    for (int64_t q = 0; q < s; q++) {
-        float *bd = out_d + q * k;
-        int64_t *bi = out_i + q * k, cnt = 0;
-        const float *c = qry + 3 * q;
-        for (int64_t i = 0; i < n; i++) {
-            float d = sqd(pts + 3 * i, c);
-            if (r2 >= 0.0f && d > r2) continue;
-            push(bd, bi, &cnt, k, d, i);
+/* partially order c[0..m) so that c[0..k) are the k smallest (quickselect, Hoare-style) */
+static void select_k(cand_t *c, int64_t m, int64_t k) {
+    int64_t lo = 0, hi = m - 1;
+    while (lo < hi) {
+        cand_t piv = c[lo + (hi - lo) / 2];
+        int64_t i = lo, j = hi;
+        while (i <= j) {
+            while (cand_less(c[i], piv)) i++;
+            while (cand_less(piv, c[j])) j--;
+            if (i <= j) { cand_t t = c[i]; c[i] = c[j]; c[j] = t; i++; j--; }
         }
-        for (int64_t j = cnt; j < k; j++) { bd[j] = INFINITY; bi[j] = cnt ? bi[0] : 0; }
+        if (k - 1 <= j) hi = j;
+        else if (k - 1 >= i) lo = i;
+        else break;
     }
 }
+
+static void sort_small(cand_t *c, int64_t m) {
+    for (int64_t a = 1; a < m; a++) {
+        cand_t v = c[a];
+        int64_t j = a;
+        while (j > 0 && cand_less(v, c[j - 1])) { c[j] = c[j - 1]; j--; }
+        c[j] = v;
+    }
+}
+
+/* for each of s queries: the k nearest of n points with d2 <= r2 (r2 < 0: no radius), nearest
+   first; out_i (s, k), out_d (s, k) (missing: index of the nearest found, distance INFINITY) */
+void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2, int64_t k,
+             int64_t *out_i, float *out_d) {
+    float *c = soa(pts, n);
+    float *d = (float *)malloc(sizeof(float) * (n ? n : 1));
+    cand_t *cand = (cand_t *)malloc(sizeof(cand_t) * (n ? n : 1));
+    float limit = r2 >= 0.0f ? r2 : INFINITY;
+    for (int64_t q = 0; q < s; q++) {
+        float *bd = out_d + q * k;
+        int64_t *bi = out_i + q * k, m = 0;
+        sq_dists(c, n, qry + 3 * q, d);
+        if (k <= 4) {                     /* few neighbours: keep a sorted buffer while scanning */
+            float thr = limit;                /* admit d <= thr while filling, then d < cand[k-1].d */
+            for (int64_t lo = 0; lo < n; lo += 16) {
+                int64_t hi = lo + 16 < n ? lo + 16 : n, any = 0;
+                for (int64_t i = lo; i < hi; i++) any |= (d[i] <= thr);
+                if (!any) continue;           /* the common case: a vector compare per 16 points */
+                for (int64_t i = lo; i < hi; i++) {
+                    if (!(d[i] <= limit) || (m == k && !cand_less((cand_t){d[i], i}, cand[k - 1]))) continue;
+                    int64_t j = m < k ? m : k - 1;
+                    while (j > 0 && cand_less((cand_t){d[i], i}, cand[j - 1])) { cand[j] = cand[j - 1]; j--; }
+                    cand[j] = (cand_t){d[i], i};
+                    if (m < k) m++;
+                    if (m == k) thr = cand[k - 1].d;
+                }
+            }
+        } else {                          /* many: gather the candidates, select k, sort them */
+            for (int64_t i = 0; i < n; i++) {         /* branch-free compaction */
+                cand[m].d = d[i]; cand[m].i = i;
+                m += (d[i] <= limit);
+            }
+            if (m > k) { select_k(cand, m, k); m = k; }
+            sort_small(cand, m);
+        }
+        for (int64_t j = 0; j < m; j++) { bd[j] = cand[j].d; bi[j] = cand[j].i; }
+        for (int64_t j = m; j < k; j++) { bd[j] = INFINITY; bi[j] = m ? cand[0].i : 0; }
+    }
+    free(c); free(d); free(cand);
+}
+
+/* max over the neighbour axis of x (m, k, c) -> y (m, c) and arg (m, c): the first k attaining
+   the maximum (a NaN wins, as in torch's max); c <= MAX_K_CHANNELS. T is float, or uint16_t
+   holding bfloat16 bits (exact: the maximum is one of the inputs). */
+#define MAX_K_CHANNELS 1024
+static inline float bf16_load(uint16_t h) { uint32_t u = (uint32_t)h << 16; float f; memcpy(&f, &u, 4); return f; }
+static inline uint16_t bf16_store(float f) { uint32_t u; memcpy(&u, &f, 4); return (uint16_t)(u >> 16); }
+static inline float f32_load(float v) { return v; }
+static inline float f32_store(float v) { return v; }
+#define MAX_OVER_K(NAME, T, LOAD, STORE)                                                       \
+void NAME(const T *x, int64_t m, int64_t k, int64_t c, T *y, uint8_t *arg) {                   \
+    float best[MAX_K_CHANNELS];                                                                \
+    for (int64_t r = 0; r < m; r++) {                                                          \
+        const T *xr = x + r * k * c;                                                           \
+        uint8_t *ar = arg + r * c;                                                             \
+        for (int64_t j = 0; j < c; j++) { best[j] = LOAD(xr[j]); ar[j] = 0; }                  \
+        for (int64_t q = 1; q < k; q++) {                                                      \
+            const T *xq = xr + q * c;                                                          \
+            for (int64_t j = 0; j < c; j++) {                                                  \
+                float v = LOAD(xq[j]), b = best[j];                                            \
+                int take = (v > b) | ((v != v) & (b == b));                                    \
+                best[j] = take ? v : b;                                                        \
+                ar[j] = take ? (uint8_t)q : ar[j];                                             \
+            }                                                                                  \
+        }                                                                                      \
+        for (int64_t j = 0; j < c; j++) y[r * c + j] = STORE(best[j]);                         \
+    }                                                                                          \
+}
+MAX_OVER_K(tfn_max_k_f32, float, f32_load, f32_store)
+MAX_OVER_K(tfn_max_k_bf16, uint16_t, bf16_load, bf16_store)
+
+/* its gradient: out (m, k, c) = g (m, c) where k == arg, else 0 (element size 2 or 4 bytes) */
+#define MAX_OVER_K_BACKWARD(NAME, T)                                                           \
+void NAME(const T *g, const uint8_t *arg, int64_t m, int64_t k, int64_t c, T *out) {           \
+    for (int64_t r = 0; r < m; r++) {                                                          \
+        const T *gr = g + r * c;                                                               \
+        const uint8_t *ar = arg + r * c;                                                       \
+        for (int64_t q = 0; q < k; q++) {                                                      \
+            T *o = out + (r * k + q) * c;                                                      \
+            for (int64_t j = 0; j < c; j++) o[j] = (ar[j] == q) ? gr[j] : (T)0;                \
+        }                                                                                      \
+    }                                                                                          \
+}
+MAX_OVER_K_BACKWARD(tfn_max_k_backward_f32, uint32_t)
+MAX_OVER_K_BACKWARD(tfn_max_k_backward_bf16, uint16_t)
 """
 
 _BUILD_TAG = "O3 no-fp-contract march=native|plain"   # part of the cache key
@@ -119,6 +223,10 @@ def _build() -> ctypes.CDLL | None:
     ptr = ctypes.c_void_p
     lib.tfn_fps.argtypes = [ptr, i64, i64, ptr]
     lib.tfn_knn.argtypes = [ptr, i64, ptr, i64, f32, i64, ptr, ptr]
+    for name in ("tfn_max_k_f32", "tfn_max_k_bf16"):
+        getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
+    for name in ("tfn_max_k_backward_f32", "tfn_max_k_backward_bf16"):
+        getattr(lib, name).argtypes = [ptr, ptr, i64, i64, i64, ptr]
     return lib
 
 
@@ -140,6 +248,35 @@ def fps(pos: np.ndarray, m: int) -> np.ndarray:
     pos = _c(pos, np.float32)
     out = np.empty(m, np.int64)
     library().tfn_fps(pos.ctypes.data, len(pos), m, out.ctypes.data)
+    return out
+
+
+MAX_OVER_K_DTYPES = {"float32": "f32", "bfloat16": "bf16"}   # torch dtype name -> kernel suffix
+MAX_OVER_K_CHANNELS = 1024                                    # MAX_K_CHANNELS of the C source
+
+
+def max_over_k(x):
+    """x (M, K, C) contiguous float32/bfloat16 CPU torch tensor, K <= 255, C <= 1024 -> (y (M, C), arg (M, C)
+    uint8): the maximum over K and the first index attaining it."""
+    import torch
+
+    m, k, c = x.shape
+    suffix = MAX_OVER_K_DTYPES[str(x.dtype).split(".")[-1]]
+    y = torch.empty((m, c), dtype=x.dtype)
+    arg = torch.empty((m, c), dtype=torch.uint8)
+    getattr(library(), f"tfn_max_k_{suffix}")(x.data_ptr(), m, k, c, y.data_ptr(), arg.data_ptr())
+    return y, arg
+
+
+def max_over_k_backward(grad, arg, k: int):
+    """grad (M, C) of max_over_k's y, arg (M, C) -> the gradient (M, K, C) of its input."""
+    import torch
+
+    m, c = grad.shape
+    grad = grad.contiguous()
+    suffix = MAX_OVER_K_DTYPES[str(grad.dtype).split(".")[-1]]
+    out = torch.empty((m, k, c), dtype=grad.dtype)
+    getattr(library(), f"tfn_max_k_backward_{suffix}")(grad.data_ptr(), arg.data_ptr(), m, k, c, out.data_ptr())
     return out
 
 
