@@ -19,7 +19,7 @@ data:
   num_demos: 50
   generate_seed: 0
 train:
-  epochs: 30
+  epochs: 40
   batch_size: 24
   lr: 1.0e-4
   seed: 0

@@ -16,7 +16,8 @@ import taichi as ti
 from .ball import FloatingBall
 from .config import SimConfig
 from .neighbors import NeighborGrid
-from .sdf import ShapeTable, vec3
+from .sdf import BIG, ShapeTable, vec3
+from .shapes import KIND_MESH
 
 
 @ti.data_oriented
@@ -46,6 +47,14 @@ class PBFSolver:
         # Gradient of the solid-boundary density at each particle (all solids; the ball's share).
         self.boundary_grad = ti.Vector.field(3, ti.f32, shape=n_max)
         self.boundary_grad_ball = ti.Vector.field(3, ti.f32, shape=n_max)
+        # Skipping far tools: at predict, each particle's distance to the analytic tools less the
+        # reach of every tool term (`sdf_slack`, m) at `sdf_anchor`. SDFs are 1-Lipschitz, so while
+        # a particle stays within that slack of its anchor (tools do not move within a substep) every
+        # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
+        self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.sdf_slack = ti.field(ti.f32, shape=n_max)
+        self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
+        self.skip_far_tools[None] = 1
         self.lo = ti.Vector(list(cfg.domain_lo))
         self.hi = ti.Vector(list(cfg.domain_hi))
         self.capacity = n_max
@@ -94,7 +103,10 @@ class PBFSolver:
         rho = 0.0
         grad = vec3(0.0, 0.0, 0.0)
         grad_ball = vec3(0.0, 0.0, 0.0)
+        far = self.tools_far(i, p)
         for k in range(self.shapes.count[None]):
+            if far and self.shapes.kind[k] != KIND_MESH:
+                continue
             d, nrm = self.shapes.sdf_normal(k, p)
             if d < h:
                 r, dr = self.ghost_density(d)
@@ -121,13 +133,36 @@ class PBFSolver:
 
     # --- collisions ------------------------------------------------------------------------------
     @ti.func
-    def project(self, i, p):
-        """Push predicted position p of particle i out of every tool and the ball, into the box."""
+    def tools_far(self, i, p):
+        """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
+        slack = self.sdf_slack[i]
+        return slack > 0 and (p - self.sdf_anchor[i]).norm_sqr() < slack * slack
+
+    @ti.func
+    def project(self, i, p, record: ti.template()):
+        """Push predicted position p of particle i out of every tool and the ball, into the box.
+        With `record` (at predict) also set the particle's far-tool slack and anchor."""
         clearance = self.k["clearance"][None]
+        far = False
+        if ti.static(not record):
+            far = self.tools_far(i, p)
+        slack = BIG
+        pushed = False
         for k in range(self.shapes.count[None]):
+            mesh = self.shapes.kind[k] == KIND_MESH
+            if far and not mesh:
+                continue
             d, nrm = self.shapes.sdf_normal(k, p)
+            if not mesh:
+                slack = ti.min(slack, d)
             if d < clearance:
                 p += (clearance - d) * nrm
+                pushed = True
+        if ti.static(record):
+            self.sdf_anchor[i] = p
+            # the farthest reach of a tool term: the ghost density (h) or the friction band
+            reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
+            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack - reach)
         dp = self.ball.contact(p, clearance)
         p += dp
         self.ball.push[i] += dp
@@ -139,7 +174,7 @@ class PBFSolver:
         for i in range(n):
             v = self.v[i] + dt * vec3(gx, gy, gz)
             self.v[i] = v
-            self.pred[0, i] = self.project(i, self.x[i] + dt * v)
+            self.pred[0, i] = self.project(i, self.x[i] + dt * v, True)
 
     @ti.func
     def compute_lambda(self, n: ti.i32, src: ti.i32):
@@ -203,7 +238,7 @@ class PBFSolver:
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
             self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
-            self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0)
+            self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0, False)
 
     @ti.func
     def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
@@ -214,7 +249,10 @@ class PBFSolver:
         for i in range(n):
             p = self.pred[src, i]
             x = self.x[i]
+            far = self.tools_far(i, p)
             for k in range(self.shapes.count[None]):
+                if far and self.shapes.kind[k] != KIND_MESH:
+                    continue
                 d, nrm = self.shapes.sdf_normal(k, p)
                 if d < band:
                     tool_disp = self.shapes.displacement(k, p)

@@ -178,6 +178,32 @@ def test_determinism_bit_identical(world):
         assert np.array_equal(u, v)
 
 
+def test_skipping_far_tools_is_exact(world):
+    """The solver skips the tool SDFs of particles provably out of their reach (1-Lipschitz
+    distance bound); that changes no bit of the result (a moving, tilting cup of ~1300 particles)."""
+    def run():
+        world.clear()
+        cup = BoxContainer(0.2, 0.2, 0.3, 0.02)
+        i = world.add_tool(cup, make_pose())
+        world.add_fluid_block((-0.1, 0.02, -0.1), (0.1, 0.13, 0.1))
+        pose = world.tool_pose(i)
+        for _ in range(10):
+            pose = apply_delta(pose, cup.pivot_local, [0.004, 0.002, 0.0, 0.0, 0.0, 0.01])
+            world.set_tool_pose(i, pose)
+            world.step()
+        far = world.solver.sdf_slack.to_numpy()[:world.num_particles] > 0
+        return world.particle_positions().copy(), world.particle_velocities().copy(), far
+
+    x_fast, v_fast, far = run()
+    assert far.mean() > 0.2              # the skip did happen for a good share of the particles
+    world.solver.skip_far_tools[None] = 0
+    try:
+        x_full, v_full, _ = run()
+    finally:
+        world.solver.skip_far_tools[None] = 1
+    assert np.array_equal(x_fast, x_full) and np.array_equal(v_fast, v_full)
+
+
 def test_a_rising_tool_lifts_the_ball(world):
     """A kinematic solid box moving up under a resting ball carries it: the ball ends on the box's
     top face (within 0.2 spacing: contact keeps the sphere exactly out of the SDF, and the last

@@ -144,3 +144,17 @@ def test_all_seeds_aggregates(tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["seeds"] == [0, 1] and len(summary["per_seed_best_success"]) == 2
     assert (tmp_path / "run" / "seed_1" / "summary.json").is_file()
+
+
+def test_dataset_recorded_with_other_observations_is_refused():
+    """Demonstrations seen through another camera than the evaluation env's: a clear error that
+    names the key; settings that only change videos are not compared."""
+    class Demos:
+        manifest = {"task_config": {"observation": {"camera": {"position": [1.2, 1.5, 0.1]},
+                                                    "max_points": 2000, "video_size": 256}}}
+
+    same = {"observation": {"camera": {"position": (1.2, 1.5, 0.1)}, "max_points": 2000, "video_size": 512}}
+    tfn_train._check_same_observation(same, Demos(), "data/x")      # tuples vs lists, video only
+    other = {"observation": {"camera": {"position": [0.35, 1.8, 2.1]}, "max_points": 2000}}
+    with pytest.raises(ValueError, match=r"data/x.*other observation settings \(camera\)"):
+        tfn_train._check_same_observation(other, Demos(), "data/x")

@@ -52,6 +52,25 @@ def ensure_dataset(cfg: Config):
     return demos
 
 
+VIDEO_ONLY_OBSERVATION_KEYS = ("video_camera", "video_size")   # what the policy never sees
+
+
+def _check_same_observation(env_config, demos, path: str) -> None:
+    """A policy evaluated on other observations than it was trained on (another camera, point
+    budget, water source) fails for a reason nobody sees: refuse, naming the differing keys."""
+    made = (getattr(demos, "manifest", None) or {}).get("task_config", {}).get("observation")
+    now = (env_config or {}).get("observation") if isinstance(env_config, dict) else None
+    if made is None or now is None:
+        return
+    made, now = json.loads(json.dumps(made)), json.loads(json.dumps(now))   # tuples vs lists
+    differ = sorted(k for k in set(made) | set(now)
+                    if k not in VIDEO_ONLY_OBSERVATION_KEYS and made.get(k) != now.get(k))
+    if differ:
+        raise ValueError(f"{path}: the demonstrations were recorded with other observation settings "
+                         f"({', '.join(differ)}) than the evaluation env uses; regenerate the dataset "
+                         f"(delete the folder, or set data.path to a new one)")
+
+
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -140,6 +159,7 @@ class Workspace:
         if names != self.spec.class_names or dims != self.spec.action_dims:
             raise ValueError(f"env {self.cfg.task} has classes {names} / action dims {dims}, the dataset "
                              f"{self.cfg.data.path} has {self.spec.class_names} / {self.spec.action_dims}")
+        _check_same_observation(getattr(env.unwrapped, "config", None), self.demos, self.cfg.data.path)
         return env
 
     def demonstrator_success(self) -> float | None:

@@ -37,10 +37,13 @@ scene:
   start_pose: null                 # 6D: random start pose of the controlled cup (see 6D config)
 
 observation:
-  camera:                          # SoftGym's default PourWater view
-    position: [1.2, 1.5, 0.1]
-    yaw: 1.4137166941154069        # 0.45 pi (FleX yaw about +y)
-    pitch: -1.1344640137963142     # -65 degrees (looks down)
+  camera:                          # front-high view: keeps a lifted, tilted cup in frame
+    # SoftGym's view (position [1.2, 1.5, 0.1], yaw 0.45 pi, pitch -65 deg) loses the controlled
+    # cup once the demonstrator lifts it over a tall target (no tool point in 7.5% of the steps
+    # of 50 demonstrations, 18 of them affected); a policy that stops seeing the tool cannot
+    # recover. This view has the whole cup in frame in 99% of those steps and part of it in all.
+    position: [0.35, 1.8, 2.1]
+    look_at: [0.35, 0.6, 0.0]
     fov_y_deg: 45.0
     width: 128
     height: 128
