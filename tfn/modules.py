@@ -67,6 +67,45 @@ def _native_max_ok(x: torch.Tensor) -> bool:
 USE_NATIVE_MAX = True
 
 
+class _LinearMaxOverNeighbours(torch.autograd.Function):
+    """y = max over dim -2 of (x @ w.T), x (M, K, C_in), w (C_out, C_in), with max(dim)'s
+    pick-one gradient, never materialising the (M, K, C_out) product: the forward multiplies
+    blocks of neighbourhoods that stay in the cache and keeps only maxima and a uint8 argmax; the
+    backward (tfn.native) sends each channel's gradient through its argmax row only, C_out * C_in
+    multiply-adds per neighbourhood instead of K times that in two dense products. The same
+    function and gradient as `max_over_neighbours(x @ w.T)` (float32 accumulation)."""
+
+    BLOCK_ELEMENTS = 1 << 20     # product elements per forward block (2 MB in bfloat16)
+
+    @staticmethod
+    def forward(ctx, x, w):
+        m, k, _ = x.shape
+        cout = w.shape[0]
+        y = torch.empty((m, cout), dtype=x.dtype)
+        arg = torch.empty((m, cout), dtype=torch.uint8)
+        wt = w.t()
+        rows = max(1, _LinearMaxOverNeighbours.BLOCK_ELEMENTS // (k * cout))
+        for lo in range(0, m, rows):
+            hi = min(m, lo + rows)
+            native.max_over_k(torch.matmul(x[lo:hi], wt), y[lo:hi], arg[lo:hi])
+        ctx.save_for_backward(x, w, arg)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, w, arg = ctx.saved_tensors
+        dx, dw = native.linear_max_backward(grad, arg, x, w)
+        return dx, dw.to(w.dtype)
+
+
+def linear_max_over_neighbours(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """(M, K, C_in), (C_out, C_in) -> (M, C_out): max over K of x @ w.T (fused when native)."""
+    if (x.requires_grad or w.requires_grad) and _native_max_ok(x) and x.dtype == w.dtype \
+            and w.shape[0] <= native.MAX_OVER_K_CHANNELS:
+        return _LinearMaxOverNeighbours.apply(x, w)
+    return max_over_neighbours(nn.functional.linear(x, w))
+
+
 def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
     """(..., K, C) -> (..., C)."""
     if not x.requires_grad:
@@ -135,11 +174,14 @@ class MLP(nn.Module):
             self._eval_cache = (key, layers)
         return layers
 
-    def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
+    def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True,
+              skip_last: bool = False) -> torch.Tensor:
         x = x.to(self.compute_dtype)
         layers = self._layers(first_applied, last_bias)
         last = len(layers) - 1
         for i, (weight, bias, bn) in enumerate(layers):
+            if i == last and skip_last:
+                break
             if i > 0 or not first_applied:
                 x = nn.functional.linear(x, weight, bias)
             if i == last:
@@ -156,17 +198,19 @@ class MLP(nn.Module):
         return x
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
-                first_applied: bool = False, last_bias: bool = True) -> torch.Tensor:
+                first_applied: bool = False, last_bias: bool = True, skip_last: bool = False) -> torch.Tensor:
         """`first_applied`: x is already the first Linear's output (see PointNetConv);
-        `last_bias=False`: the last Linear's bias is left for the caller to add."""
+        `last_bias=False`: the last Linear's bias is left for the caller to add;
+        `skip_last`: return the last Linear's input (the caller applies that Linear)."""
         want = self.channels[1] if first_applied else self.channels[0]
         if x.shape[-1] != want:
             raise ValueError(f"{self!r} expects {want} input channels, got {x.shape[-1]}")
+        width = self.channels[-2] if skip_last else self.channels[-1]
         if valid is None or bool(valid.all()):
-            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias)
-            return out.reshape(x.shape[:-1] + (self.channels[-1],))
-        rows = self._rows(x[valid], first_applied, last_bias)
-        out = rows.new_zeros(x.shape[:-1] + (self.channels[-1],))
+            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias, skip_last)
+            return out.reshape(x.shape[:-1] + (width,))
+        rows = self._rows(x[valid], first_applied, last_bias, skip_last)
+        out = rows.new_zeros(x.shape[:-1] + (width,))
         out[valid] = rows
         return out
 
@@ -209,12 +253,14 @@ class PointNetConv(nn.Module):
         if not nn_.training and not torch.is_grad_enabled():
             return self._blocked_inference(feats, pos, centres, nbr, centre_valid, split, bias)
         grouped = self._group(feats, pos, centres, nbr, split)
+        w_last = nn_.lins[-1].weight.to(dt)
         if not bool(centre_valid.all()):
-            h = nn_(grouped[centre_valid], first_applied=split, last_bias=False)   # (M, K, C_out)
-            out = h.new_zeros(centre_valid.shape + (h.shape[-1],))
-            out[centre_valid] = max_over_neighbours(h) + bias
+            h = nn_(grouped[centre_valid], first_applied=split, skip_last=True)    # (M, K, C_hidden)
+            out = h.new_zeros(centre_valid.shape + (w_last.shape[0],))
+            out[centre_valid] = linear_max_over_neighbours(h, w_last) + bias
             return out
-        return max_over_neighbours(nn_(grouped, first_applied=split, last_bias=False)) + bias
+        h = nn_(grouped, first_applied=split, skip_last=True)                      # (B, S, K, C_hidden)
+        return linear_max_over_neighbours(h.flatten(0, 1), w_last).unflatten(0, h.shape[:2]) + bias
 
     def _group(self, feats, pos, centres, nbr, split):
         """-> (B, S, K, C) MLP input rows [x_j, pos_j - c_i] (with `split`: the first Linear's

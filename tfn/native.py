@@ -144,6 +144,12 @@ void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2,
 #define MAX_K_CHANNELS 1024
 static inline float bf16_load(uint16_t h) { uint32_t u = (uint32_t)h << 16; float f; memcpy(&f, &u, 4); return f; }
 static inline uint16_t bf16_store(float f) { uint32_t u; memcpy(&u, &f, 4); return (uint16_t)(u >> 16); }
+static inline uint16_t bf16_store_rne(float f) {          /* round to nearest even, as torch */
+    uint32_t u; memcpy(&u, &f, 4);
+    if ((u & 0x7fffffffu) > 0x7f800000u) return (uint16_t)((u >> 16) | 0x40);   /* NaN stays NaN */
+    u += 0x7fffu + ((u >> 16) & 1u);
+    return (uint16_t)(u >> 16);
+}
 static inline float f32_load(float v) { return v; }
 static inline float f32_store(float v) { return v; }
 #define MAX_OVER_K(NAME, T, LOAD, STORE)                                                       \
@@ -182,6 +188,37 @@ void NAME(const T *g, const uint8_t *arg, int64_t m, int64_t k, int64_t c, T *ou
 }
 MAX_OVER_K_BACKWARD(tfn_max_k_backward_f32, uint32_t)
 MAX_OVER_K_BACKWARD(tfn_max_k_backward_bf16, uint16_t)
+
+/* the backward of y = max_k (x w^T) (x (m, k, cin), w (cout, cin)) given g = dL/dy (m, cout) and
+   the argmax arg (m, cout): only row arg[r, c] of neighbourhood r sees channel c, so
+   dx[r, arg, :] += g[r, c] w[c, :] and dw[c, :] += g[r, c] x[r, arg, :], float32 accumulation,
+   cout * cin multiply-adds per neighbourhood instead of k times that for the dense products.
+   dx (m, k, cin) is written in T; dw (cout, cin) float32 is accumulated into (zero it first). */
+#define LINEAR_MAX_BACKWARD(NAME, T, LOAD, STORE)                                              \
+void NAME(const T *g, const uint8_t *arg, const T *x, const T *w, int64_t m, int64_t k,        \
+          int64_t cin, int64_t cout, T *dx, float *dw) {                                       \
+    float *acc = (float *)malloc(sizeof(float) * k * cin);                                     \
+    float *wf = (float *)malloc(sizeof(float) * cout * cin);                                   \
+    for (int64_t j = 0; j < cout * cin; j++) wf[j] = LOAD(w[j]);                               \
+    for (int64_t r = 0; r < m; r++) {                                                          \
+        const T *xr = x + r * k * cin;                                                         \
+        memset(acc, 0, sizeof(float) * k * cin);                                               \
+        for (int64_t c = 0; c < cout; c++) {                                                   \
+            float gv = LOAD(g[r * cout + c]);                                                  \
+            if (gv == 0.0f) continue;                                                          \
+            int64_t a = arg[r * cout + c];                                                     \
+            float *ar = acc + a * cin, *dwc = dw + c * cin;                                    \
+            const float *wc = wf + c * cin;                                                    \
+            const T *xa = xr + a * cin;                                                        \
+            for (int64_t j = 0; j < cin; j++) { ar[j] += gv * wc[j]; dwc[j] += gv * LOAD(xa[j]); } \
+        }                                                                                      \
+        T *dxr = dx + r * k * cin;                                                             \
+        for (int64_t j = 0; j < k * cin; j++) dxr[j] = STORE(acc[j]);                          \
+    }                                                                                          \
+    free(acc); free(wf);                                                                       \
+}
+LINEAR_MAX_BACKWARD(tfn_linear_max_backward_f32, float, f32_load, f32_store)
+LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_store_rne)
 """
 
 _BUILD_TAG = "O3 no-fp-contract march=native|plain"   # part of the cache key
@@ -227,6 +264,8 @@ def _build() -> ctypes.CDLL | None:
         getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
     for name in ("tfn_max_k_backward_f32", "tfn_max_k_backward_bf16"):
         getattr(lib, name).argtypes = [ptr, ptr, i64, i64, i64, ptr]
+    for name in ("tfn_linear_max_backward_f32", "tfn_linear_max_backward_bf16"):
+        getattr(lib, name).argtypes = [ptr, ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr]
     return lib
 
 
@@ -255,17 +294,39 @@ MAX_OVER_K_DTYPES = {"float32": "f32", "bfloat16": "bf16"}   # torch dtype name 
 MAX_OVER_K_CHANNELS = 1024                                    # MAX_K_CHANNELS of the C source
 
 
-def max_over_k(x):
+def max_over_k(x, y=None, arg=None):
     """x (M, K, C) contiguous float32/bfloat16 CPU torch tensor, K <= 255, C <= 1024 -> (y (M, C), arg (M, C)
-    uint8): the maximum over K and the first index attaining it."""
+    uint8): the maximum over K and the first index attaining it (written into contiguous `y` and
+    `arg` when given)."""
     import torch
 
     m, k, c = x.shape
     suffix = MAX_OVER_K_DTYPES[str(x.dtype).split(".")[-1]]
-    y = torch.empty((m, c), dtype=x.dtype)
-    arg = torch.empty((m, c), dtype=torch.uint8)
+    y = torch.empty((m, c), dtype=x.dtype) if y is None else y
+    arg = torch.empty((m, c), dtype=torch.uint8) if arg is None else arg
+    if y.shape != (m, c) or arg.shape != (m, c) or not (y.is_contiguous() and arg.is_contiguous()):
+        raise ValueError(f"max_over_k: outputs must be contiguous ({m}, {c})")
     getattr(library(), f"tfn_max_k_{suffix}")(x.data_ptr(), m, k, c, y.data_ptr(), arg.data_ptr())
     return y, arg
+
+
+def linear_max_backward(grad, arg, x, w):
+    """Gradients of y = max over K of x @ w.T (x (M, K, Cin), w (Cout, Cin), both float32 or both
+    bfloat16, contiguous CPU) from grad (M, Cout) and the argmax arg (M, Cout) uint8 ->
+    (dx (M, K, Cin) in x's dtype, dw (Cout, Cin) float32)."""
+    import torch
+
+    m, k, cin = x.shape
+    cout = w.shape[0]
+    grad = grad.to(x.dtype).contiguous()
+    suffix = MAX_OVER_K_DTYPES[str(x.dtype).split(".")[-1]]
+    w = w.contiguous()                      # a named reference: alive during the call
+    dx = torch.empty_like(x)
+    dw = torch.zeros((cout, cin), dtype=torch.float32)
+    getattr(library(), f"tfn_linear_max_backward_{suffix}")(
+        grad.data_ptr(), arg.data_ptr(), x.data_ptr(), w.data_ptr(), m, k, cin, cout,
+        dx.data_ptr(), dw.data_ptr())
+    return dx, dw
 
 
 def max_over_k_backward(grad, arg, k: int):
