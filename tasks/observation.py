@@ -70,8 +70,8 @@ class Observer:
         self.world, self.cfg = world, cfg
         self.camera = make_camera(cfg["camera"])
         size = int(cfg["video_size"])
-        # Videos may use a wider view than the observation camera (which is SoftGym's and loses
-        # tall cups once lifted); without `video_camera` they use the observation camera.
+        # Videos may use another view than the observation camera (a larger, frontal one);
+        # without `video_camera` they use the observation camera.
         self.video_camera = make_camera(cfg.get("video_camera") or cfg["camera"], size, size)
         self.renderer = renderer_for(world, max(size, self.camera.width), max(size, self.camera.height))
         self.spec = CloudSpec(objects=tuple(objects), max_points=int(cfg["max_points"]),
@@ -108,5 +108,5 @@ class Observer:
         return obs, cloud.tool_visible
 
     def video_frame(self) -> np.ndarray:
-        """(S, S, 3) uint8 RGB of the video camera (same view as the observation camera)."""
+        """(S, S, 3) uint8 RGB of the video camera."""
         return self.renderer.render(self.video_camera, rgb=True).rgb
