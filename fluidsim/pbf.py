@@ -165,7 +165,8 @@ class PBFSolver:
             self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack - reach)
         dp = self.ball.contact(p, clearance)
         p += dp
-        self.ball.push[i] += dp
+        if self.ball.active[None]:
+            self.ball.push[i] += dp
         return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
 
     # --- the stages of one substep -----------------------------------------------------------
@@ -237,7 +238,8 @@ class PBFSolver:
                 dp += (lam_i + self.lam[self.grid.ids[i, s]] + scorr) * ti.Vector([gw[0], gw[1], gw[2]])
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
-            self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
+            if self.ball.active[None]:
+                self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
             self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0, False)
 
     @ti.func
