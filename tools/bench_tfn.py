@@ -61,6 +61,12 @@ def _policy(n_points: int, k: int, bf16: bool, compile_: bool):
 
 def time_train_step(n_points: int, k: int, batch: int, steps: int, bf16: bool = True,
                     compile_: bool = False, cached_plan: bool = True) -> float:
+    """Median seconds of a training step after one warm-up step."""
+    return _train_step_times(n_points, k, batch, steps, bf16, compile_, cached_plan)[0]
+
+
+def _train_step_times(n_points, k, batch, steps, bf16=True, compile_=False, cached_plan=True):
+    """-> (median, best) seconds of `steps` training steps after one warm-up step."""
     policy, cfg = _policy(n_points, k, bf16, compile_)
     data = _samples(n_points, batch, cfg)
     if not cached_plan:
@@ -75,7 +81,7 @@ def time_train_step(n_points: int, k: int, batch: int, steps: int, bf16: bool = 
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:]))
+    return float(np.median(times[1:])), float(np.min(times[1:]))
 
 
 def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple[float, float]:
@@ -102,8 +108,11 @@ def run(args) -> dict:
     reps = 5 if args.quick else 20
     res = {"torch_threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(),
            "load_avg_1m_before": os.getloadavg()[0]}     # other jobs on the machine inflate timings
-    res["train_step_s_2000"] = time_train_step(2000, 64, args.batch, steps, True, args.compile)
-    res["train_step_s_512"] = time_train_step(512, 16, args.batch, steps, True, args.compile)
+    # median of the timed steps (the figure to quote) and the best one (this machine is shared)
+    res["train_step_s_2000"], res["train_step_s_2000_best"] = _train_step_times(2000, 64, args.batch, steps, True,
+                                                                                args.compile)
+    res["train_step_s_512"], res["train_step_s_512_best"] = _train_step_times(512, 16, args.batch, steps, True,
+                                                                              args.compile)
     if args.baseline:
         from tfn import pointops
         pointops.USE_NATIVE = False
