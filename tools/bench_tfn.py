@@ -84,8 +84,8 @@ def _train_step_times(n_points, k, batch, steps, bf16=True, compile_=False, cach
     return float(np.median(times[1:])), float(np.min(times[1:]))
 
 
-def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple[float, float]:
-    """-> (ms per act() call, of which ms for the plan)."""
+def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple[float, float, float]:
+    """-> (median ms per act() call, of which ms for the plan, best ms per act() call)."""
     policy, cfg = _policy(n_points, k, bf16, False)
     rng = np.random.default_rng(1)
     obs = {"points": rng.uniform(0, 0.6, (n_points, 3)).astype(np.float32),
@@ -100,7 +100,7 @@ def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple
         t0 = time.perf_counter()
         build_plan(pos, torch.tensor([n_points]), cfg.hierarchy)
         t_plan.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan))
+    return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act))
 
 
 def run(args) -> dict:
@@ -122,7 +122,7 @@ def run(args) -> dict:
             pointops.USE_NATIVE = True
     if args.fp32:
         res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, False)
-    res["infer_ms_2000"], res["infer_plan_ms_2000"] = time_inference(2000, 64, reps)
+    res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"] = time_inference(2000, 64, reps)
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["load_avg_1m_after"] = os.getloadavg()[0]
     for k, v in res.items():
