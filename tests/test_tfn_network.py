@@ -239,8 +239,8 @@ def test_inference_path_equals_the_autograd_eval_path(bf16):
     net.train()
     net(pos, x, counts)                        # some non-trivial running statistics
     net.eval()
-    old = modules.PointNetConv.INFERENCE_BLOCK_ROWS
-    modules.PointNetConv.INFERENCE_BLOCK_ROWS = 100          # several blocks per cloud
+    old = modules.PointNetConv.INFERENCE_BLOCK_ELEMENTS
+    modules.PointNetConv.INFERENCE_BLOCK_ELEMENTS = 100 * 128    # several blocks per cloud
     try:
         for _ in range(2):
             with torch.no_grad():
@@ -252,7 +252,7 @@ def test_inference_path_equals_the_autograd_eval_path(bf16):
                 for p in net.parameters():
                     p.mul_(1.01)
     finally:
-        modules.PointNetConv.INFERENCE_BLOCK_ROWS = old
+        modules.PointNetConv.INFERENCE_BLOCK_ELEMENTS = old
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -234,9 +234,11 @@ class PointNetConv(nn.Module):
     # big matmul on N points instead of S * K neighbour rows
     SPLIT_FIRST_LAYER_MIN_FEATURES = 32
 
-    # inference processes this many grouped rows (centres x neighbours) at a time, so that each
-    # block's activations stay in the cache (exact: eval rows are independent; ~2x faster here)
-    INFERENCE_BLOCK_ROWS = 16384
+    # inference pushes blocks of neighbourhoods through the MLP whose widest activation has about
+    # this many elements (2 MB in bf16: it stays in the cache; exact, eval rows are independent).
+    # Measured at 2000 points / 64 neighbours: SA1 9.4 ms, SA2 7.6 ms per cloud, against 11.1 and
+    # 10.0 ms with 16k-row blocks and ~2x that unblocked.
+    INFERENCE_BLOCK_ELEMENTS = 1 << 20
 
     def forward(self, x, pos, centres, nbr, centre_valid):
         nn_ = self.local_nn
@@ -282,7 +284,7 @@ class PointNetConv(nn.Module):
         flat_feats = None if feats is None else feats.reshape(1, b * n, feats.shape[-1])
         rows = centre_valid.reshape(-1).nonzero().squeeze(1)
         out = torch.zeros(b * s, self.local_nn.channels[-1], dtype=bias.dtype, device=pos.device)
-        step = max(1, self.INFERENCE_BLOCK_ROWS // k)
+        step = max(1, self.INFERENCE_BLOCK_ELEMENTS // (k * max(self.local_nn.channels[1:])))
         for lo in range(0, len(rows), step):
             sel = rows[lo:lo + step]
             grouped = self._group(flat_feats, flat_pos, flat_centres[:, sel], flat_nbr[:, sel], split)
