@@ -201,26 +201,21 @@ def test_max_over_neighbours_gradcheck():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_native_max_over_neighbours_matches_torch_max(dtype):
-    """The C max kernel gives torch.max(dim)'s values and its pick-one gradient exactly, NaN
-    included (it propagates), for both compute dtypes."""
-    from tfn import modules, native
+def test_native_max_over_k_matches_torch_max(dtype):
+    """The C max kernel gives torch.max(dim)'s values and indices exactly (the first index
+    attaining the maximum), NaN included (it propagates), for both compute dtypes."""
+    from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     g = torch.Generator().manual_seed(3)
     x = torch.randn(37, 19, 24, generator=g).to(dtype)
+    x[:, 11] = x[:, 4]                      # exact ties: the lower index must win
     x[5, 7, 3] = float("nan")
-    grad = torch.randn(37, 24, generator=g).to(dtype)
-    x1 = x.clone().requires_grad_()
-    y1 = modules.max_over_neighbours(x1)
-    assert modules._native_max_ok(x1)
-    y1.backward(grad)
-    x2 = x.clone().requires_grad_()
-    y2 = x2.max(dim=-2).values
-    y2.backward(grad)
-    assert torch.equal(y1.isnan(), y2.isnan()) and bool(y1.isnan()[5, 3])
-    torch.testing.assert_close(y1, y2, rtol=0, atol=0, equal_nan=True)
-    torch.testing.assert_close(x1.grad, x2.grad, rtol=0, atol=0)
+    y, arg = native.max_over_k(x)
+    ref = x.max(dim=-2)
+    assert bool(y.isnan()[5, 3]) and int(arg[5, 3]) == 7
+    torch.testing.assert_close(y, ref.values, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(arg.long(), ref.indices)
 
 
 @pytest.mark.parametrize("bf16", [False, True])

@@ -73,6 +73,9 @@ def test_directvector_act_and_bad_obs():
         policy.act({"points": np.zeros((3, 3)), "classes": np.zeros(3)})
     with pytest.raises(ValueError, match="unknown method"):
         build_policy(PolicyConfig(method="nope"), SPEC3)
+    for method in ("toolflownet", "directvector"):
+        with pytest.raises(ValueError, match=rf"{method} loss must be one of \['.*'\], got 'l1'"):
+            build_policy(PolicyConfig(method=method, loss="l1", **SMALL), SPEC3)
 
 
 def _write_demo_dataset(path, clouds, actions, pivots):

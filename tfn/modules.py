@@ -19,36 +19,20 @@ from .pointops import batched_gather, interpolate
 
 
 class _MaxOverNeighbours(torch.autograd.Function):
-    """max over dim -2 of (..., K, C), K <= 255, with max(dim)'s gradient rule: each (row, channel)
-    sends its gradient to the first neighbour attaining the maximum.
-
-    With tfn.native (float32/bfloat16 on the CPU) one pass computes the maxima and a uint8 argmax,
-    and the backward writes the sparse gradient in one pass: ~10x cheaper than PyTorch's
-    max(dim) or an amax + equality-mask backward on the (B*S, K, C) activations, which were a third
-    of the training step. Elsewhere: amax forward and the mask backward (ties share equally; for
-    the repeated filler neighbours of a ball query, copies of one point, each point then gets the
-    same total gradient as with the pick-one rule)."""
+    """max over dim -2 of (..., K, C), the PyTorch path (the training path of PointNetConv is the
+    fused `linear_max_over_neighbours`; this one serves other devices and dtypes). Forward by
+    amax; the gradient is shared equally among exact ties, which only occur for the repeated
+    filler neighbours of a ball query (copies of one point), so each point gets the same total
+    gradient as with max(dim)'s pick-one rule."""
 
     @staticmethod
     def forward(ctx, x):
-        k = x.shape[-2]
-        if _native_max_ok(x):
-            y, arg = native.max_over_k(x.reshape(-1, k, x.shape[-1]))
-            ctx.save_for_backward(arg)
-            ctx.native, ctx.shape, ctx.dtype = True, x.shape, x.dtype
-            return y.reshape(x.shape[:-2] + x.shape[-1:])
         y = x.amax(dim=-2)
         ctx.save_for_backward(x, y)
-        ctx.native = False
         return y
 
     @staticmethod
     def backward(ctx, grad):
-        if ctx.native:
-            (arg,) = ctx.saved_tensors
-            shape = ctx.shape
-            g = native.max_over_k_backward(grad.reshape(-1, shape[-1]).to(ctx.dtype), arg, shape[-2])
-            return g.reshape(shape)
         x, y = ctx.saved_tensors
         mask = x == y.unsqueeze(-2)
         # ties per (row, channel), K <= 255; summing the bool mask viewed as uint8 in uint8 avoids
@@ -63,17 +47,18 @@ def _native_max_ok(x: torch.Tensor) -> bool:
             and str(x.dtype).split(".")[-1] in native.MAX_OVER_K_DTYPES and native.library() is not None)
 
 
-# use the C kernel of tfn.native for max over neighbours when it builds (set False to force PyTorch)
+# use the C kernels of tfn.native for the fused last layer + max when they build (False: PyTorch)
 USE_NATIVE_MAX = True
 
 
 class _LinearMaxOverNeighbours(torch.autograd.Function):
     """y = max over dim -2 of (x @ w.T), x (M, K, C_in), w (C_out, C_in), with max(dim)'s
     pick-one gradient, never materialising the (M, K, C_out) product: the forward multiplies
-    blocks of neighbourhoods that stay in the cache and keeps only maxima and a uint8 argmax; the
-    backward (tfn.native) sends each channel's gradient through its argmax row only, C_out * C_in
-    multiply-adds per neighbourhood instead of K times that in two dense products. The same
-    function and gradient as `max_over_neighbours(x @ w.T)` (float32 accumulation)."""
+    blocks of neighbourhoods that stay in the cache and keeps only maxima and a uint8 argmax (one
+    C pass, ~10x cheaper than max(dim)); the backward (tfn.native) sends each channel's gradient
+    through its argmax row only, C_out * C_in multiply-adds per neighbourhood instead of K times
+    that in two dense products and an amax-mask backward, which were a third of the training
+    step. The same function and gradient as `x @ w.T` then max(dim) (float32 accumulation)."""
 
     BLOCK_ELEMENTS = 1 << 20     # product elements per forward block (2 MB in bfloat16)
 

@@ -174,21 +174,6 @@ void NAME(const T *x, int64_t m, int64_t k, int64_t c, T *y, uint8_t *arg) {    
 MAX_OVER_K(tfn_max_k_f32, float, f32_load, f32_store)
 MAX_OVER_K(tfn_max_k_bf16, uint16_t, bf16_load, bf16_store)
 
-/* its gradient: out (m, k, c) = g (m, c) where k == arg, else 0 (element size 2 or 4 bytes) */
-#define MAX_OVER_K_BACKWARD(NAME, T)                                                           \
-void NAME(const T *g, const uint8_t *arg, int64_t m, int64_t k, int64_t c, T *out) {           \
-    for (int64_t r = 0; r < m; r++) {                                                          \
-        const T *gr = g + r * c;                                                               \
-        const uint8_t *ar = arg + r * c;                                                       \
-        for (int64_t q = 0; q < k; q++) {                                                      \
-            T *o = out + (r * k + q) * c;                                                      \
-            for (int64_t j = 0; j < c; j++) o[j] = (ar[j] == q) ? gr[j] : (T)0;                \
-        }                                                                                      \
-    }                                                                                          \
-}
-MAX_OVER_K_BACKWARD(tfn_max_k_backward_f32, uint32_t)
-MAX_OVER_K_BACKWARD(tfn_max_k_backward_bf16, uint16_t)
-
 /* the backward of y = max_k (x w^T) (x (m, k, cin), w (cout, cin)) given g = dL/dy (m, cout) and
    the argmax arg (m, cout): only row arg[r, c] of neighbourhood r sees channel c, so
    dx[r, arg, :] += g[r, c] w[c, :] and dw[c, :] += g[r, c] x[r, arg, :], float32 accumulation,
@@ -262,8 +247,6 @@ def _build() -> ctypes.CDLL | None:
     lib.tfn_knn.argtypes = [ptr, i64, ptr, i64, f32, i64, ptr, ptr]
     for name in ("tfn_max_k_f32", "tfn_max_k_bf16"):
         getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
-    for name in ("tfn_max_k_backward_f32", "tfn_max_k_backward_bf16"):
-        getattr(lib, name).argtypes = [ptr, ptr, i64, i64, i64, ptr]
     for name in ("tfn_linear_max_backward_f32", "tfn_linear_max_backward_bf16"):
         getattr(lib, name).argtypes = [ptr, ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr]
     return lib
@@ -327,18 +310,6 @@ def linear_max_backward(grad, arg, x, w):
         grad.data_ptr(), arg.data_ptr(), x.data_ptr(), w.data_ptr(), m, k, cin, cout,
         dx.data_ptr(), dw.data_ptr())
     return dx, dw
-
-
-def max_over_k_backward(grad, arg, k: int):
-    """grad (M, C) of max_over_k's y, arg (M, C) -> the gradient (M, K, C) of its input."""
-    import torch
-
-    m, c = grad.shape
-    grad = grad.contiguous()
-    suffix = MAX_OVER_K_DTYPES[str(grad.dtype).split(".")[-1]]
-    out = torch.empty((m, k, c), dtype=grad.dtype)
-    getattr(library(), f"tfn_max_k_backward_{suffix}")(grad.data_ptr(), arg.data_ptr(), m, k, c, out.data_ptr())
-    return out
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0):

@@ -71,9 +71,12 @@ class Policy(nn.Module):
 
     method_name = "?"
     segmentation = True   # whether the network needs the feature propagation part of the plan
+    losses: tuple = ()    # the values cfg.loss may take for this method
 
     def __init__(self, cfg: PolicyConfig, spec: TaskSpec):
         super().__init__()
+        if cfg.loss not in self.losses:
+            raise ValueError(f"{self.method_name} loss must be one of {list(self.losses)}, got {cfg.loss!r}")
         self.cfg, self.spec = cfg, spec
         self.num_classes = len(spec.class_names)
         dims = list(spec.action_dims)

@@ -14,11 +14,10 @@ from .base import Policy, register_method
 @register_method("directvector")
 class DirectVectorPolicy(Policy):
     segmentation = False
+    losses = ("mse", "pm")
 
     def __init__(self, cfg, spec):
         super().__init__(cfg, spec)
-        if cfg.loss not in ("pm", "mse"):
-            raise ValueError(f"directvector loss must be 'mse' or 'pm', got {cfg.loss!r}")
         self.net = PointNet2Classification(self.num_classes, 6, cfg.hierarchy, cfg.dropout)
         self.set_compute_dtype()
 

@@ -20,11 +20,10 @@ from .base import Policy, register_method
 @register_method("toolflownet")
 class ToolFlowNetPolicy(Policy):
     segmentation = True
+    losses = ("pm", "mse")
 
     def __init__(self, cfg, spec):
         super().__init__(cfg, spec)
-        if cfg.loss not in ("pm", "mse"):
-            raise ValueError(f"toolflownet loss must be 'pm' or 'mse', got {cfg.loss!r}")
         self.net = PointNet2Segmentation(self.num_classes, 3, cfg.hierarchy, cfg.skip_connections, cfg.dropout)
         self.set_compute_dtype()
 
