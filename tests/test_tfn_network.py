@@ -277,3 +277,27 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype):
     rtol = 1e-5 if dtype == torch.float32 else 1e-2
     torch.testing.assert_close(gx.float(), x.grad.float(), rtol=rtol, atol=rtol * float(x.grad.abs().max()))
     torch.testing.assert_close(gw.float(), w.grad.float(), rtol=rtol, atol=rtol * float(w.grad.abs().max()))
+
+
+def test_native_ball_query_with_distance_ties():
+    """On a coarse lattice many distances tie exactly: the C ball query must still return the k
+    nearest in the order (distance, index), the nearest first and the others by index, as a float32
+    reference computed the same way (differences summed x, y, z) picks them. Exact indices."""
+    from tfn import native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    rng = np.random.default_rng(7)
+    for n, k, radius in ((700, 64, 0.25), (300, 20, 0.5), (90, 64, 0.3), (40, 5, 1.0)):
+        pts = (rng.integers(0, 6, (n, 3)) * 0.1).astype(np.float32)      # 216 sites: duplicates too
+        centres = pts[rng.choice(n, 50)]
+        idx, d2 = native.knn(pts, centres, k, radius * radius, index_order=True)
+        for q, c in enumerate(centres):
+            diff = pts - c
+            d = (diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1]) + diff[:, 2] * diff[:, 2]
+            inside = np.flatnonzero(d <= np.float32(radius * radius))
+            chosen = inside[np.lexsort((inside, d[inside]))][:k]            # (distance, index) order
+            m = len(chosen)
+            assert idx[q, 0] == chosen[0]
+            assert idx[q, 1:m].tolist() == sorted(chosen[1:].tolist())
+            assert np.array_equal(d2[q, :m], d[idx[q, :m]])
+            assert (idx[q, m:] == chosen[0]).all() and np.isinf(d2[q, m:]).all()

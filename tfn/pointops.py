@@ -10,8 +10,9 @@ gets the same indices alone or in a batch. Positions are metres; radii are metre
 
 - `farthest_point_sample`: ceil(ratio * n_b) indices per cloud, deterministic start at index 0.
 (Each has a C twin in tfn.native, used when it builds: same indices, ~20x faster per cloud.)
-- `ball_query`: for each centre, the k nearest points within the radius (the centre itself is
-  always one); empty slots repeat the nearest, which leaves a max aggregation unchanged.
+- `ball_query`: for each centre, the k nearest points within the radius, the nearest (the centre
+  itself) first and the others in index order (a max over them does not depend on the order, and
+  no sort is needed); empty slots repeat the nearest, which leaves a max aggregation unchanged.
 - `knn_weights`: k nearest source points per target and inverse squared distance weights
   (PointNet++ feature propagation); missing neighbours get weight 0.
 """
@@ -97,11 +98,15 @@ def _pair_sqdist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (diff * diff).sum(-1)
 
 
-def _k_smallest_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2: float):
-    """Per centre, the k nearest of `pts` with squared distance <= radius2 (inf where missing)."""
+def _k_smallest_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2: float,
+                       index_order: bool = False):
+    """Per centre, the k nearest of `pts` with squared distance <= radius2 (inf where missing):
+    (squared distances, indices) (M, k), the nearest first, the others by distance or, with
+    `index_order`, by index (missing ones last)."""
     m, n = centres.shape[0], pts.shape[0]
     if _native_ok(pts):
-        ind, vals = native.knn(pts.numpy(), centres.numpy(), k, radius2 if radius2 != math.inf else -1.0)
+        ind, vals = native.knn(pts.numpy(), centres.numpy(), k, radius2 if radius2 != math.inf else -1.0,
+                               index_order)
         return torch.from_numpy(vals), torch.from_numpy(ind)
     k_eff = min(k, n)
     rows_per_block = max(1, _BLOCK_PAIRS // max(n, 1))
@@ -118,12 +123,17 @@ def _k_smallest_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2
         pad = k - k_eff
         vals = torch.cat([vals, vals.new_full((m, pad), float("inf"))], 1)
         ind = torch.cat([ind, ind[:, :1].expand(m, pad)], 1)
+    if index_order and k > 2:
+        # missing ones (inf) sort after every index
+        order = torch.where(torch.isinf(vals[:, 1:]), n, ind[:, 1:]).argsort(dim=1, stable=True)
+        vals = torch.cat([vals[:, :1], vals[:, 1:].gather(1, order)], 1)
+        ind = torch.cat([ind[:, :1], ind[:, 1:].gather(1, order)], 1)
     return vals, ind
 
 
 def ball_query(pos: torch.Tensor, counts: torch.Tensor, centres: torch.Tensor, centre_counts: torch.Tensor,
                radius: float, k: int) -> torch.Tensor:
-    """Up to k neighbours within `radius` of each centre, nearest first.
+    """Up to k nearest neighbours within `radius` of each centre, the nearest first, then by index.
 
     Args: pos (B, N, 3), counts (B,); centres (B, S, 3), centre_counts (B,) (centres are points
     of the same cloud, so each has itself as a neighbour).
@@ -135,7 +145,8 @@ def ball_query(pos: torch.Tensor, counts: torch.Tensor, centres: torch.Tensor, c
     nbr = torch.zeros(b, s, k, dtype=torch.long, device=pos.device)
     for i in range(b):
         n_i, s_i = int(counts[i]), int(centre_counts[i])
-        vals, ind = _k_smallest_within(centres[i, :s_i].float(), pos[i, :n_i].float(), k, radius * radius)
+        vals, ind = _k_smallest_within(centres[i, :s_i].float(), pos[i, :n_i].float(), k, radius * radius,
+                                       index_order=True)
         ind = torch.where(torch.isinf(vals), ind[:, :1], ind)
         nbr[i, :s_i] = ind
     return nbr
