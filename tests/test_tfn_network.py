@@ -301,3 +301,91 @@ def test_native_ball_query_with_distance_ties():
             assert idx[q, 1:m].tolist() == sorted(chosen[1:].tolist())
             assert np.array_equal(d2[q, :m], d[idx[q, :m]])
             assert (idx[q, m:] == chosen[0]).all() and np.isinf(d2[q, m:]).all()
+
+
+def _randomise_batch_norm(net, seed):
+    g = torch.Generator().manual_seed(seed)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.copy_(torch.rand(m.num_features, generator=g) - 0.5)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.rand(m.num_features, generator=g) * 0.4 - 0.2)
+
+
+def _set_compute_dtype(net, dtype):
+    for m in net.modules():
+        if hasattr(m, "compute_dtype"):
+            m.compute_dtype = dtype
+
+
+@pytest.mark.parametrize("module", ["sa1_module", "sa2_module"])
+def test_fused_pointnet_inference_matches_float32(module):
+    """The native eval pass of a PointNet layer (bf16 layers 2-3, one neighbourhood at a time) is
+    as close to the float32 network as the PyTorch bf16 path is: bf16 keeps 8 significant bits, so
+    each rounding is up to 0.4% and three layers give ~1% of the output's scale; allowed: 3% of the
+    scale, and at most twice the PyTorch bf16 path's largest error. Padded centres (NaN padding
+    points) and neighbour counts that are not a multiple of the kernel's 4-row tile are included."""
+    from tfn import modules, native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    torch.manual_seed(0)
+    h = Hierarchy(neighbors1=6, neighbors2=10)
+    net = PointNet2Segmentation(3, hierarchy=h).eval()
+    _randomise_batch_norm(net, 1)
+    pos, x, counts = _clouds([160, 97], c=3, seed=4)
+    pos[1, 97:] = float("nan")
+    x[1, 97:] = float("nan")
+    plan = build_plan(pos.nan_to_num(), counts, h)
+    v1 = torch.arange(plan["idx1"].shape[1])[None] < plan["counts1"][:, None]
+    v2 = torch.arange(plan["idx2"].shape[1])[None] < plan["counts2"][:, None]
+    results = {}
+    with torch.no_grad():
+        for name, dtype, fused in (("fp32", torch.float32, False), ("torch", torch.bfloat16, False),
+                                   ("fused", torch.bfloat16, True)):
+            _set_compute_dtype(net, dtype)
+            modules.USE_NATIVE_FUSED_INFERENCE = fused
+            try:
+                pos0, x0 = pos.nan_to_num(), x.nan_to_num()
+                x1, pos1 = net.sa1_module(x0, pos0, plan["idx1"], plan["nbr1"], v1)
+                if module == "sa1_module":
+                    out, valid = x1, v1
+                else:
+                    out, valid = net.sa2_module(x1, pos1, plan["idx2"], plan["nbr2"], v2)[0], v2
+            finally:
+                modules.USE_NATIVE_FUSED_INFERENCE = True
+            results[name] = out.float()
+    ref = results["fp32"]
+    scale = float(ref[valid].abs().max())
+    err_torch = float((results["torch"] - ref)[valid].abs().max())
+    err_fused = float((results["fused"] - ref)[valid].abs().max())
+    assert torch.isfinite(results["fused"]).all()
+    assert (results["fused"][~valid] == 0).all()
+    assert err_fused <= 0.03 * scale and err_fused <= 2 * err_torch + 1e-3 * scale, (err_fused, err_torch, scale)
+
+
+def test_fused_pointnet_inference_is_independent_of_threads():
+    """Every centre is computed alone: 1, 2 or 3 threads give bit-identical outputs."""
+    from tfn import native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(3)
+    n, s, k, c1, c2, c3 = 300, 50, 13, 16, 64, 128
+    pos = torch.rand(n, 3, generator=g)
+    nbr = torch.randint(0, n, (s, k), generator=g)
+    centres = pos[nbr[:, 0]].contiguous()
+    args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
+            torch.randn(c1 // 2, c2, 2, generator=g).bfloat16(), torch.randn(c2, generator=g),
+            torch.randn(c2 // 2, c3, 2, generator=g).bfloat16(), torch.randn(c3, generator=g))
+    outs = [native.pointnet_max_bf16(*args, threads=t) for t in (1, 2, 3)]
+    if outs[0] is None:
+        pytest.skip("this CPU/compiler has no AVX512-BF16: the PyTorch path is used")
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    # against a float32 evaluation of the same function (inputs of layers 2-3 rounded to bf16 as
+    # the kernel does): 1% of the scale for the bf16 rounding of the hidden layer and output
+    h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5]).bfloat16().float()
+    w2 = args[6].float().permute(0, 2, 1).reshape(c1, c2)
+    w3 = args[8].float().permute(0, 2, 1).reshape(c2, c3)
+    h2 = torch.relu(h1 @ w2 + args[7]).bfloat16().float()
+    ref = (h2 @ w3).amax(1) + args[9]
+    torch.testing.assert_close(outs[0].float(), ref, rtol=0, atol=0.01 * float(ref.abs().max()))

@@ -49,6 +49,8 @@ def _native_max_ok(x: torch.Tensor) -> bool:
 
 # use the C kernels of tfn.native for the fused last layer + max when they build (False: PyTorch)
 USE_NATIVE_MAX = True
+# eval PointNet layers in one native pass per neighbourhood when it builds (bf16; False: PyTorch)
+USE_NATIVE_FUSED_INFERENCE = True
 
 
 class _LinearMaxOverNeighbours(torch.autograd.Function):
@@ -128,20 +130,20 @@ class MLP(nn.Module):
         self.compute_dtype = torch.float32
         self._eval_cache = None
 
-    def _layers(self, first_applied: bool, last_bias: bool) -> list:
-        """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in the
-        compute dtype. Eval: BatchNorm (running statistics) is folded into the Linear before it,
+    def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
+        """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
+        `dtype` (default: the compute dtype). Eval: BatchNorm (running statistics) is folded into the Linear before it,
         the same affine map. Under no_grad in eval the result is cached until a parameter or
         statistic changes (tensor versions: an optimiser step or load_state_dict bumps them)."""
         fold = not self.training
         cacheable = fold and not torch.is_grad_enabled()
         if cacheable:
             state = list(self.parameters()) + list(self.buffers())
-            key = (self.compute_dtype, first_applied, last_bias,
+            key = (dtype or self.compute_dtype, first_applied, last_bias,
                    tuple((t.data_ptr(), t._version) for t in state))
             if self._eval_cache is not None and self._eval_cache[0] == key:
                 return self._eval_cache[1]
-        dt, last, layers = self.compute_dtype, len(self.lins) - 1, []
+        dt, last, layers = dtype or self.compute_dtype, len(self.lins) - 1, []
         for i, lin in enumerate(self.lins):
             bn = self.norms[i] if (self.norms is not None and i < last) else None
             weight, bias = lin.weight, lin.bias
@@ -213,6 +215,7 @@ class PointNetConv(nn.Module):
     def __init__(self, local_nn: MLP):
         super().__init__()
         self.local_nn = local_nn
+        self._packed = None
 
     # with at least this many input features, the first Linear is applied to the points before
     # grouping: W [x_j, rel] + b = (W_x x_j)[gathered] + W_rel rel + b, the same function with the
@@ -228,6 +231,10 @@ class PointNetConv(nn.Module):
     def forward(self, x, pos, centres, nbr, centre_valid):
         nn_ = self.local_nn
         dt = nn_.compute_dtype
+        if not nn_.training and not torch.is_grad_enabled():
+            out = self._fused_inference(x, pos, centres, nbr, centre_valid)
+            if out is not None:
+                return out
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
         if split:
             c = x.shape[-1]
@@ -260,6 +267,50 @@ class PointNetConv(nn.Module):
             b = None if nn_.norms is not None else nn_.lins[0].bias.to(dt)   # cancelled by BatchNorm
             return batched_gather(feats, nbr) + nn.functional.linear(rel, w_rel, b)
         return rel if feats is None else torch.cat([batched_gather(feats, nbr), rel], -1)
+
+    def _fused_packed(self):
+        """Eval weights for tfn.native.pointnet_max_bf16: (W1x, b1, R, W2, b2, W3, b3) with
+        BatchNorm folded, float32 but W2, W3 bf16 in VNNI pairs (cached with the folded layers)."""
+        layers = self.local_nn._layers(False, True, torch.float32)
+        if self._packed is not None and self._packed[0] is layers:
+            return self._packed[1]
+        (w1, b1, _), (w2, b2, _), (w3, b3, _) = layers
+        c = w1.shape[1] - 3
+
+        def vnni(w):                   # (cout, cin) -> (cin / 2, cout, 2): pairs of inputs per output
+            return w.to(torch.bfloat16).t().reshape(w.shape[1] // 2, 2, w.shape[0]).permute(0, 2, 1).contiguous()
+
+        zeros = torch.zeros(w1.shape[0])
+        packed = (w1[:, :c].contiguous(), zeros if b1 is None else b1.contiguous(), w1[:, c:].t().contiguous(),
+                  vnni(w2), torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), vnni(w3), b3.contiguous())
+        self._packed = (layers, packed)
+        return packed
+
+    def _fused_inference(self, x, pos, centres, nbr, centre_valid):
+        """The eval forward in one native pass per neighbourhood (tfn.native.pointnet_max_bf16),
+        or None where it does not apply (float32 compute, not three layers, sizes, no kernel)."""
+        nn_ = self.local_nn
+        c1, c2, c3 = nn_.channels[1:] if len(nn_.channels) == 4 else (0, 0, 0)
+        if (not USE_NATIVE_FUSED_INFERENCE or nn_.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
+                or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or native.library() is None):
+            return None
+        w1x, b1, r1, w2, b2, w3, b3 = self._fused_packed()
+        b, s, k = nbr.shape
+        n = pos.shape[1]
+        flat_pos = pos.reshape(b * n, 3).float().contiguous()
+        p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
+        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k).contiguous()
+        valid = centre_valid.reshape(-1)
+        rows = valid.nonzero().squeeze(1)
+        got = native.pointnet_max_bf16(rows, flat_nbr, flat_pos, centres.reshape(b * s, 3).float().contiguous(),
+                                       p1.contiguous(), r1, w2, b2, w3, b3, torch.get_num_threads())
+        if got is None:
+            return None
+        if len(rows) == b * s:
+            return got.reshape(b, s, c3)
+        out = got.new_zeros(b * s, c3)
+        out[rows] = got
+        return out.reshape(b, s, c3)
 
     def _blocked_inference(self, feats, pos, centres, nbr, centre_valid, split, bias):
         b, s, k = nbr.shape

@@ -329,9 +329,135 @@ void NAME(const T *g, const uint8_t *arg, const T *x, const T *w, int64_t m, int
 }
 LINEAR_MAX_BACKWARD(tfn_linear_max_backward_f32, float, f32_load, f32_store)
 LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_store_rne)
+
+/* ---- Inference of a PointNet layer, fused: per centre i, max over its neighbours j of
+   W3 relu(W2 relu(P_j + R (pos_j - c_i)) + b2), plus b3 (the eval MLP of a set abstraction with
+   BatchNorm folded in; P_j = W1x x_j + b1 per point and R = W1rel, both float32, computed by the
+   caller). One neighbourhood at a time, every activation stays in the L1/L2 cache instead of
+   megabytes of (S * K, C) tensors going through memory between separate matmuls, ReLUs and a max.
+   Layer 1 in float32; layers 2 and 3 bfloat16 x bfloat16 with float32 accumulation (AVX512-BF16
+   dot products), the precision of the bf16 matmuls it replaces; hidden activations are rounded
+   to bf16 (nearest even), the output too. Centres are split over `threads` POSIX threads; every
+   centre is computed alone, so the result does not depend on the thread count. */
+#if defined(__AVX512F__) && defined(__AVX512BF16__)
+#include <pthread.h>
+#define PN_FUSED 1
+typedef struct {
+    const int64_t *rows, *nbr; int64_t lo, hi, k;
+    const float *pos, *centres, *p1, *r1;      /* r1: (3, c1), the x, y, z columns of W1rel */
+    const uint16_t *w2, *w3; const float *b2, *b3;   /* w: [cin / 2][cout][2] (VNNI pairs) */
+    int64_t c1, c2, c3;
+    uint16_t *out;
+} pn_job;
+
+static inline __m512bh pn_bh(__m512i v) { return (__m512bh)v; }
+
+/* rows (a multiple of 4) x cin bf16 (row-major) times w -> 4 x 64 float32 accumulators per tile */
+#define PN_TILE(A, CIN, W, COUT, R0, Q0, ACC)                                                  \
+    for (int64_t p = 0; p < (CIN) / 2; p++) {                                                  \
+        const uint16_t *wp = (W) + (p * (COUT) + (Q0)) * 2;                                    \
+        __m512bh b0 = pn_bh(_mm512_loadu_si512(wp)), b1 = pn_bh(_mm512_loadu_si512(wp + 32)); \
+        __m512bh b2_ = pn_bh(_mm512_loadu_si512(wp + 64)), b3_ = pn_bh(_mm512_loadu_si512(wp + 96)); \
+        for (int r = 0; r < 4; r++) {                                                          \
+            int32_t pair; memcpy(&pair, (A) + ((R0) + r) * (CIN) + 2 * p, 4);                  \
+            __m512bh a = pn_bh(_mm512_set1_epi32(pair));                                       \
+            ACC[r][0] = _mm512_dpbf16_ps(ACC[r][0], a, b0);                                    \
+            ACC[r][1] = _mm512_dpbf16_ps(ACC[r][1], a, b1);                                    \
+            ACC[r][2] = _mm512_dpbf16_ps(ACC[r][2], a, b2_);                                   \
+            ACC[r][3] = _mm512_dpbf16_ps(ACC[r][3], a, b3_);                                   \
+        }                                                                                      \
+    }
+
+static void *pn_run(void *arg) {
+    pn_job *J = (pn_job *)arg;
+    int64_t k = J->k, kp = (k + 3) / 4 * 4, c1 = J->c1, c2 = J->c2, c3 = J->c3;
+    uint16_t *h1 = (uint16_t *)aligned_alloc(64, (size_t)((kp * c1 * 2 + 63) / 64 * 64));
+    uint16_t *h2 = (uint16_t *)aligned_alloc(64, (size_t)((kp * c2 * 2 + 63) / 64 * 64));
+    for (int64_t t = J->lo; t < J->hi; t++) {
+        int64_t i = J->rows[t];
+        const int64_t *nb = J->nbr + i * k;
+        const float *ci = J->centres + 3 * i;
+        for (int64_t r = 0; r < kp; r++) {                 /* layer 1 (float32), padded rows repeat */
+            int64_t j = nb[r < k ? r : k - 1];
+            __m512 rx = _mm512_set1_ps(J->pos[3 * j] - ci[0]);
+            __m512 ry = _mm512_set1_ps(J->pos[3 * j + 1] - ci[1]);
+            __m512 rz = _mm512_set1_ps(J->pos[3 * j + 2] - ci[2]);
+            const float *pj = J->p1 + j * c1;
+            for (int64_t c = 0; c < c1; c += 16) {
+                __m512 v = _mm512_loadu_ps(pj + c);
+                v = _mm512_fmadd_ps(_mm512_loadu_ps(J->r1 + c), rx, v);
+                v = _mm512_fmadd_ps(_mm512_loadu_ps(J->r1 + c1 + c), ry, v);
+                v = _mm512_fmadd_ps(_mm512_loadu_ps(J->r1 + 2 * c1 + c), rz, v);
+                v = _mm512_max_ps(v, _mm512_setzero_ps());
+                _mm256_storeu_si256((__m256i *)(h1 + r * c1 + c), (__m256i)_mm512_cvtneps_pbh(v));
+            }
+        }
+        for (int64_t q0 = 0; q0 < c2; q0 += 64)             /* layer 2: relu(h1 W2 + b2) */
+            for (int64_t r0 = 0; r0 < kp; r0 += 4) {
+                __m512 acc[4][4];
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++) acc[r][q] = _mm512_loadu_ps(J->b2 + q0 + 16 * q);
+                PN_TILE(h1, c1, J->w2, c2, r0, q0, acc)
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++)
+                        _mm256_storeu_si256((__m256i *)(h2 + (r0 + r) * c2 + q0 + 16 * q),
+                                            (__m256i)_mm512_cvtneps_pbh(_mm512_max_ps(acc[r][q], _mm512_setzero_ps())));
+            }
+        for (int64_t q0 = 0; q0 < c3; q0 += 64) {           /* layer 3, max over the rows, + b3 */
+            __m512 best[4];
+            for (int q = 0; q < 4; q++) best[q] = _mm512_set1_ps(-INFINITY);
+            for (int64_t r0 = 0; r0 < kp; r0 += 4) {
+                __m512 acc[4][4];
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++) acc[r][q] = _mm512_setzero_ps();
+                PN_TILE(h2, c2, J->w3, c3, r0, q0, acc)
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++) best[q] = _mm512_max_ps(best[q], acc[r][q]);
+            }
+            for (int q = 0; q < 4; q++)
+                _mm256_storeu_si256((__m256i *)(J->out + t * c3 + q0 + 16 * q),
+                                    (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(best[q], _mm512_loadu_ps(J->b3 + q0 + 16 * q))));
+        }
+    }
+    free(h1); free(h2);
+    return NULL;
+}
+#endif
+
+/* out (s, c3) bf16 for the centres rows[0..s); returns 0 when this build has no fused kernel
+   (no AVX512-BF16) or the sizes do not fit it (c1 % 16, c2 % 64, c3 % 64, k >= 1) */
+int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr, int64_t k,
+                              const float *pos, const float *centres, const float *p1, const float *r1,
+                              const uint16_t *w2, const float *b2, const uint16_t *w3, const float *b3,
+                              int64_t c1, int64_t c2, int64_t c3, int64_t threads, uint16_t *out) {
+#ifdef PN_FUSED
+    if (k < 1 || c1 % 16 || c2 % 64 || c3 % 64) return 0;
+    if (threads < 1) threads = 1;
+    if (threads > 16) threads = 16;
+    if (threads > s) threads = s > 0 ? s : 1;
+    pn_job jobs[16];
+    pthread_t tid[16];
+    for (int64_t t = 0; t < threads; t++) {
+        pn_job j = {rows, nbr, s * t / threads, s * (t + 1) / threads, k, pos, centres, p1, r1,
+                    w2, w3, b2, b3, c1, c2, c3, out};
+        jobs[t] = j;
+    }
+    int64_t started = 0;
+    for (int64_t t = 1; t < threads; t++)
+        if (pthread_create(&tid[t], NULL, pn_run, &jobs[t]) == 0) started = t; else break;
+    pn_run(&jobs[0]);
+    for (int64_t t = 1; t <= started; t++) pthread_join(tid[t], NULL);
+    for (int64_t t = started + 1; t < threads; t++) pn_run(&jobs[t]);   /* a thread that failed to start */
+    return 1;
+#else
+    (void)rows; (void)s; (void)nbr; (void)k; (void)pos; (void)centres; (void)p1; (void)r1; (void)w2;
+    (void)b2; (void)w3; (void)b3; (void)c1; (void)c2; (void)c3; (void)threads; (void)out;
+    return 0;
+#endif
+}
 """
 
-_BUILD_TAG = "O3 no-fp-contract march=native|plain"   # part of the cache key
+_BUILD_TAG = "O3 no-fp-contract pthread march=native|plain"   # part of the cache key
 _lib = None
 _tried = False
 
@@ -351,7 +477,7 @@ def _build() -> ctypes.CDLL | None:
                     f.write(_SOURCE)
                 out = os.path.join(tmp, "pointops.so")
                 cc = os.environ.get("CC", "cc")
-                base = [cc, "-O3", "-ffp-contract=off", "-fPIC", "-shared", src, "-o", out, "-lm"]
+                base = [cc, "-O3", "-ffp-contract=off", "-fPIC", "-shared", "-pthread", src, "-o", out, "-lm"]
                 # this CPU's vector units if the compiler can (-ffp-contract=off keeps the float
                 # arithmetic, hence the indices, the same); no OpenMP: torch has its own threads
                 for extra in (["-march=native"], []):
@@ -374,6 +500,8 @@ def _build() -> ctypes.CDLL | None:
         getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
     for name in ("tfn_linear_max_backward_f32", "tfn_linear_max_backward_bf16"):
         getattr(lib, name).argtypes = [ptr, ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr]
+    lib.tfn_pointnet_max_bf16.argtypes = [ptr, i64, ptr, i64] + [ptr] * 8 + [i64] * 4 + [ptr]
+    lib.tfn_pointnet_max_bf16.restype = i64
     return lib
 
 
@@ -435,6 +563,29 @@ def linear_max_backward(grad, arg, x, w):
         grad.data_ptr(), arg.data_ptr(), x.data_ptr(), w.data_ptr(), m, k, cin, cout,
         dx.data_ptr(), dw.data_ptr())
     return dx, dw
+
+
+def pointnet_max_bf16(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
+    """The fused inference of a PointNet layer (see the C source): torch CPU tensors, rows (s,)
+    int64 centre rows, nbr (S, k) int64 into the points, pos (N, 3) and centres (S, 3) float32,
+    p1 (N, c1) and r1 (3, c1) float32, w2 (c1 / 2, c2, 2) and w3 (c2 / 2, c3, 2) bfloat16 (VNNI
+    pairs), b2 (c2,) and b3 (c3,) float32 -> out (s, c3) bfloat16, or None where this build or these
+    sizes have no fused kernel."""
+    import torch
+
+    tensors = (rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3)
+    if not all(t.is_contiguous() and t.device.type == "cpu" for t in tensors):
+        raise ValueError("pointnet_max_bf16: contiguous CPU tensors expected")
+    c1, c2, c3 = p1.shape[1], w2.shape[1], w3.shape[1]
+    k = nbr.shape[1]
+    if w2.shape != (c1 // 2, c2, 2) or w3.shape != (c2 // 2, c3, 2) or r1.shape != (3, c1) or c1 % 2:
+        raise ValueError(f"pointnet_max_bf16: inconsistent shapes {[tuple(t.shape) for t in tensors]}")
+    out = torch.empty((rows.shape[0], c3), dtype=torch.bfloat16)
+    done = library().tfn_pointnet_max_bf16(
+        rows.data_ptr(), rows.shape[0], nbr.data_ptr(), k, pos.data_ptr(), centres.data_ptr(),
+        p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
+        c1, c2, c3, int(threads), out.data_ptr())
+    return out if done else None
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0, index_order: bool = False):
