@@ -389,3 +389,39 @@ def test_fused_pointnet_inference_is_independent_of_threads():
     h2 = torch.relu(h1 @ w2 + args[7]).bfloat16().float()
     ref = (h2 @ w3).amax(1) + args[9]
     torch.testing.assert_close(outs[0].float(), ref, rtol=0, atol=0.01 * float(ref.abs().max()))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fused_batch_norm_relu_matches_pytorch(dtype):
+    """Training BatchNorm + ReLU (native, fused) against nn.functional.batch_norm then relu: the
+    output, the input/weight/bias gradients and the running statistics. float32: 1e-5 of the scale
+    (summation order); bf16: 1e-2 of the scale (outputs and gradients are rounded to bf16, 2^-8,
+    once here and once in PyTorch); the rows split over three threads."""
+    from tfn import modules, native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(5)
+    m, c = 6001, 48
+    z = (torch.randn(m, c, generator=g) * 2 + 1).to(dtype)
+    gy = torch.randn(m, c, generator=g).to(dtype)
+    results = []
+    for use in (True, False):
+        bn = torch.nn.BatchNorm1d(c)
+        bn.weight.data = torch.rand(c, generator=torch.Generator().manual_seed(1)) + 0.5
+        bn.bias.data = torch.rand(c, generator=torch.Generator().manual_seed(2)) - 0.5
+        zz = z.clone().requires_grad_()
+        modules.USE_NATIVE_BN_RELU = use
+        threads = torch.get_num_threads()
+        torch.set_num_threads(3)                 # the native passes split the rows over 3 threads
+        try:
+            y = modules.batch_norm_relu_train(zz, bn)
+            y.backward(gy)
+        finally:
+            modules.USE_NATIVE_BN_RELU = True
+            torch.set_num_threads(threads)
+        results.append([t.detach().float() for t in (y, zz.grad, bn.weight.grad, bn.bias.grad,
+                                                      bn.running_mean, bn.running_var)])
+    tol = 1e-5 if dtype == torch.float32 else 1e-2
+    for name, ours, ref in zip(("y", "dz", "dgamma", "dbeta", "running_mean", "running_var"), *results):
+        scale = float(ref.abs().max())
+        assert float((ours - ref).abs().max()) <= tol * scale, name

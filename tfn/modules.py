@@ -51,6 +51,8 @@ def _native_max_ok(x: torch.Tensor) -> bool:
 USE_NATIVE_MAX = True
 # eval PointNet layers in one native pass per neighbourhood when it builds (bf16; False: PyTorch)
 USE_NATIVE_FUSED_INFERENCE = True
+# training BatchNorm + ReLU fused natively when it builds (False: PyTorch)
+USE_NATIVE_BN_RELU = True
 
 
 class _LinearMaxOverNeighbours(torch.autograd.Function):
@@ -98,6 +100,48 @@ def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
     if not x.requires_grad:
         return x.amax(dim=-2)
     return _MaxOverNeighbours.apply(x)
+
+
+class _BatchNormReLU(torch.autograd.Function):
+    """relu(batch_norm(z)) in training mode (batch statistics), z (M, C), fused in tfn.native: the
+    forward makes two passes over memory instead of five, the backward two instead of eight (the
+    ReLU mask is recomputed from z, which BatchNorm's backward keeps anyway). The same function and
+    gradients as the two PyTorch ops up to float rounding. Returns (y, batch mean, biased batch
+    variance); the caller updates the running statistics."""
+
+    @staticmethod
+    def forward(ctx, z, weight, bias, eps):
+        threads = torch.get_num_threads()
+        y, mean, var, a, b = native.bn_relu_forward(z, weight, bias, eps, threads)
+        ctx.save_for_backward(z, weight, mean.float(), (var + eps).rsqrt().float(), a, b)
+        ctx.threads = threads
+        ctx.mark_non_differentiable(mean, var)
+        return y, mean, var
+
+    @staticmethod
+    def backward(ctx, grad, _grad_mean, _grad_var):
+        z, weight, mean, invstd, a, b = ctx.saved_tensors
+        dz, dgamma, dbeta = native.bn_relu_backward(grad, z, weight, mean, invstd, a, b, ctx.threads)
+        return dz, dgamma.to(weight.dtype), dbeta.to(weight.dtype), None
+
+
+def batch_norm_relu_train(x: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
+    """relu(bn(x)) for x (M, C) in training mode, updating bn's running statistics (momentum) as
+    nn.BatchNorm1d does; natively fused where it applies, else the two PyTorch ops."""
+    fused = (USE_NATIVE_BN_RELU and x.device.type == "cpu" and x.ndim == 2 and x.is_contiguous() and x.shape[0] > 1
+             and x.dtype in (torch.float32, torch.bfloat16) and bn.affine and bn.track_running_stats
+             and bn.momentum is not None and native.library() is not None)
+    if not fused:
+        x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True,
+                                     bn.momentum, bn.eps)
+        return torch.relu_(x)
+    y, mean, var = _BatchNormReLU.apply(x, bn.weight, bn.bias, bn.eps)
+    m = x.shape[0]
+    with torch.no_grad():
+        bn.running_mean.mul_(1 - bn.momentum).add_(mean.to(bn.running_mean.dtype), alpha=bn.momentum)
+        bn.running_var.mul_(1 - bn.momentum).add_((var * (m / (m - 1))).to(bn.running_var.dtype),
+                                                  alpha=bn.momentum)
+    return y
 
 
 def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
@@ -173,13 +217,15 @@ class MLP(nn.Module):
                 x = nn.functional.linear(x, weight, bias)
             if i == last:
                 break
-            if bn is not None:
-                x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias,
-                                             self.training, bn.momentum, bn.eps)
-                if self.training:
-                    bn.num_batches_tracked.add_(1)
-            # in place: neither batch_norm's nor linear's backward needs its output
-            x = torch.relu_(x)
+            if bn is not None and self.training:
+                x = batch_norm_relu_train(x, bn)
+                bn.num_batches_tracked.add_(1)
+            else:
+                if bn is not None:
+                    x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias,
+                                                 False, bn.momentum, bn.eps)
+                # in place: neither batch_norm's nor linear's backward needs its output
+                x = torch.relu_(x)
             if self.dropout > 0 and self.training:
                 x = dropout(x, self.dropout)
         return x

@@ -23,6 +23,7 @@ _SOURCE = r"""
 #include <stdlib.h>
 #include <math.h>
 #include <string.h>
+#include <pthread.h>
 #ifdef __AVX512F__
 #include <immintrin.h>
 #endif
@@ -330,6 +331,175 @@ void NAME(const T *g, const uint8_t *arg, const T *x, const T *w, int64_t m, int
 LINEAR_MAX_BACKWARD(tfn_linear_max_backward_f32, float, f32_load, f32_store)
 LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_store_rne)
 
+
+/* ---- BatchNorm (training: batch statistics) + ReLU over z (m, c) row-major, fused: the forward
+   reads z twice (statistics, then y = max(0, z a + b) with a = gamma * invstd, b = beta - mean a),
+   the backward twice (sums, then dz), instead of the five and eight passes over memory of separate
+   batch_norm, relu and their backwards. Statistics are accumulated about the first row (a shift
+   that keeps the float32 sums of blocks of rows from cancelling) and in double across blocks; the
+   ReLU mask of the backward is recomputed from z with the forward's arithmetic, so it is the same.
+   Rows are split over `threads` POSIX threads (the sums combined in thread order: deterministic
+   for a given thread count). */
+#define BN_MAX_THREADS 16
+#define BN_BLOCK 64
+typedef struct {
+    const void *z, *gy; void *out; int64_t lo, hi, c;
+    const float *shift, *a, *b, *mean, *invstd, *scale; const double *sums;
+    double *s1, *s2;                       /* per-thread sums (c each) */
+} bn_job;
+
+/* the four passes, for T = float (f32) and uint16_t holding bfloat16 bits (bf16); the inner loops
+   run over channels (contiguous) and vectorise */
+#define BN_PASSES(SUF, T, LOAD, STORE)                                                          \
+static void *bn_stats_##SUF(void *arg) {     /* sums of (z - shift), (z - shift)^2 */          \
+    bn_job *J = (bn_job *)arg;                                                                 \
+    int64_t c = J->c;                                                                          \
+    const T *z = (const T *)J->z;                                                              \
+    float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c);  \
+    for (int64_t j = 0; j < c; j++) { J->s1[j] = 0.0; J->s2[j] = 0.0; }                        \
+    for (int64_t r0 = J->lo; r0 < J->hi; r0 += BN_BLOCK) {                                     \
+        int64_t r1 = r0 + BN_BLOCK < J->hi ? r0 + BN_BLOCK : J->hi;                            \
+        for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                        \
+        for (int64_t r = r0; r < r1; r++) {                                                    \
+            const T *zr = z + r * c;                                                           \
+            for (int64_t j = 0; j < c; j++) {                                                  \
+                float v = LOAD(zr[j]) - J->shift[j];                                           \
+                f1[j] += v;                                                                    \
+                f2[j] += v * v;                                                                \
+            }                                                                                  \
+        }                                                                                      \
+        for (int64_t j = 0; j < c; j++) { J->s1[j] += f1[j]; J->s2[j] += f2[j]; }              \
+    }                                                                                          \
+    free(f1); free(f2);                                                                        \
+    return NULL;                                                                               \
+}                                                                                              \
+static void *bn_apply_##SUF(void *arg) {     /* y = max(0, z a + b) */                         \
+    bn_job *J = (bn_job *)arg;                                                                 \
+    int64_t c = J->c;                                                                          \
+    const float *a = J->a, *b = J->b;                                                          \
+    for (int64_t r = J->lo; r < J->hi; r++) {                                                  \
+        const T *zr = (const T *)J->z + r * c;                                                 \
+        T *yr = (T *)J->out + r * c;                                                           \
+        for (int64_t j = 0; j < c; j++) {                                                      \
+            float y = LOAD(zr[j]) * a[j] + b[j];                                               \
+            yr[j] = STORE(y <= 0.0f ? 0.0f : y);       /* a NaN passes, as in torch.relu */    \
+        }                                                                                      \
+    }                                                                                          \
+    return NULL;                                                                               \
+}                                                                                              \
+static void *bn_grad_sums_##SUF(void *arg) { /* sums of g, g xhat; g = gy where z a + b > 0 */  \
+    bn_job *J = (bn_job *)arg;                                                                 \
+    int64_t c = J->c;                                                                          \
+    const float *a = J->a, *b = J->b, *mu = J->mean, *is = J->invstd;                          \
+    float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c);  \
+    for (int64_t j = 0; j < c; j++) { J->s1[j] = 0.0; J->s2[j] = 0.0; }                        \
+    for (int64_t r0 = J->lo; r0 < J->hi; r0 += BN_BLOCK) {                                     \
+        int64_t r1 = r0 + BN_BLOCK < J->hi ? r0 + BN_BLOCK : J->hi;                            \
+        for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                        \
+        for (int64_t r = r0; r < r1; r++) {                                                    \
+            const T *zr = (const T *)J->z + r * c, *gr = (const T *)J->gy + r * c;             \
+            for (int64_t j = 0; j < c; j++) {                                                  \
+                float zz = LOAD(zr[j]);                                                        \
+                float g = zz * a[j] + b[j] > 0.0f ? LOAD(gr[j]) : 0.0f;                        \
+                f1[j] += g;                                                                    \
+                f2[j] += g * ((zz - mu[j]) * is[j]);                                           \
+            }                                                                                  \
+        }                                                                                      \
+        for (int64_t j = 0; j < c; j++) { J->s1[j] += f1[j]; J->s2[j] += f2[j]; }              \
+    }                                                                                          \
+    free(f1); free(f2);                                                                        \
+    return NULL;                                                                               \
+}                                                                                              \
+static void *bn_grad_apply_##SUF(void *arg) { /* dz = scale (g - mean g - xhat mean(g xhat)) */ \
+    bn_job *J = (bn_job *)arg;                                                                 \
+    int64_t c = J->c;                                                                          \
+    const float *a = J->a, *b = J->b, *mu = J->mean, *is = J->invstd, *sc = J->scale;          \
+    float *mg = (float *)malloc(sizeof(float) * c), *mgx = (float *)malloc(sizeof(float) * c); \
+    for (int64_t j = 0; j < c; j++) { mg[j] = (float)J->sums[j]; mgx[j] = (float)J->sums[c + j]; } \
+    for (int64_t r = J->lo; r < J->hi; r++) {                                                  \
+        const T *zr = (const T *)J->z + r * c, *gr = (const T *)J->gy + r * c;                 \
+        T *dr = (T *)J->out + r * c;                                                           \
+        for (int64_t j = 0; j < c; j++) {                                                      \
+            float zz = LOAD(zr[j]);                                                            \
+            float g = zz * a[j] + b[j] > 0.0f ? LOAD(gr[j]) : 0.0f;                            \
+            dr[j] = STORE(sc[j] * (g - mg[j] - ((zz - mu[j]) * is[j]) * mgx[j]));              \
+        }                                                                                      \
+    }                                                                                          \
+    free(mg); free(mgx);                                                                       \
+    return NULL;                                                                               \
+}
+BN_PASSES(f32, float, f32_load, f32_store)
+BN_PASSES(bf16, uint16_t, bf16_load, bf16_store_rne)
+
+/* run fn over row ranges of m on up to `threads` threads; job template t, per-thread sums into
+   s (threads x 2 x c) */
+static int64_t bn_parallel(void *(*fn)(void *), bn_job t, int64_t m, int64_t threads, double *s) {
+    if (threads < 1) threads = 1;
+    if (threads > BN_MAX_THREADS) threads = BN_MAX_THREADS;
+    if (threads > m / 1024 + 1) threads = m / 1024 + 1;      /* small inputs: one thread */
+    bn_job jobs[BN_MAX_THREADS];
+    pthread_t tid[BN_MAX_THREADS];
+    for (int64_t k = 0; k < threads; k++) {
+        jobs[k] = t;
+        jobs[k].lo = m * k / threads; jobs[k].hi = m * (k + 1) / threads;
+        jobs[k].s1 = s ? s + 2 * k * t.c : NULL; jobs[k].s2 = s ? s + (2 * k + 1) * t.c : NULL;
+    }
+    int64_t started = 0;
+    for (int64_t k = 1; k < threads; k++)
+        if (pthread_create(&tid[k], NULL, fn, &jobs[k]) == 0) started = k; else break;
+    fn(&jobs[0]);
+    for (int64_t k = 1; k <= started; k++) pthread_join(tid[k], NULL);
+    for (int64_t k = started + 1; k < threads; k++) fn(&jobs[k]);
+    return threads;
+}
+
+/* forward: z (m, c) -> y (m, c); mean, var (biased) (c) double, with a, b (c) float for the
+   backward. gamma, beta float32. */
+void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, const float *gamma,
+                         const float *beta, double eps, int64_t threads, void *y, double *mean,
+                         double *var, float *a, float *b) {
+    float *shift = (float *)malloc(sizeof(float) * c);
+    double *s = (double *)malloc(sizeof(double) * 2 * c * BN_MAX_THREADS);
+    for (int64_t j = 0; j < c; j++) shift[j] = bf16 ? bf16_load(((const uint16_t *)z)[j]) : ((const float *)z)[j];
+    bn_job t = {z, NULL, y, 0, 0, c, shift, a, b, NULL, NULL, NULL, NULL, NULL, NULL};
+    int64_t used = bn_parallel(bf16 ? bn_stats_bf16 : bn_stats_f32, t, m, threads, s);
+    for (int64_t j = 0; j < c; j++) {
+        double s1 = 0.0, s2 = 0.0;
+        for (int64_t k = 0; k < used; k++) { s1 += s[2 * k * c + j]; s2 += s[(2 * k + 1) * c + j]; }
+        double mu = s1 / (double)m;
+        double v = s2 / (double)m - mu * mu;
+        v = v > 0.0 ? v : 0.0;
+        mean[j] = shift[j] + mu;
+        var[j] = v;
+        double is = 1.0 / sqrt(v + eps);
+        a[j] = (float)(gamma[j] * is);
+        b[j] = (float)(beta[j] - mean[j] * gamma[j] * is);
+    }
+    bn_parallel(bf16 ? bn_apply_bf16 : bn_apply_f32, t, m, threads, NULL);
+    free(shift); free(s);
+}
+
+/* backward: from gy and z -> dz (m, c) in z's dtype, dgamma, dbeta (c) double. mean, invstd
+   (float32) as from the forward; a, b the forward's. */
+void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, int64_t bf16,
+                          const float *gamma, const float *mean, const float *invstd, const float *a,
+                          const float *b, int64_t threads, void *dz, double *dgamma, double *dbeta) {
+    double *s = (double *)malloc(sizeof(double) * 2 * c * BN_MAX_THREADS);
+    double *sums = (double *)malloc(sizeof(double) * 2 * c);
+    float *scale = (float *)malloc(sizeof(float) * c);
+    bn_job t = {z, gy, dz, 0, 0, c, NULL, a, b, mean, invstd, scale, sums, NULL, NULL};
+    int64_t used = bn_parallel(bf16 ? bn_grad_sums_bf16 : bn_grad_sums_f32, t, m, threads, s);
+    for (int64_t j = 0; j < c; j++) {
+        double s1 = 0.0, s2 = 0.0;
+        for (int64_t k = 0; k < used; k++) { s1 += s[2 * k * c + j]; s2 += s[(2 * k + 1) * c + j]; }
+        dbeta[j] = s1; dgamma[j] = s2;
+        sums[j] = s1 / (double)m; sums[c + j] = s2 / (double)m;
+        scale[j] = gamma[j] * invstd[j];
+    }
+    bn_parallel(bf16 ? bn_grad_apply_bf16 : bn_grad_apply_f32, t, m, threads, NULL);
+    free(s); free(sums); free(scale);
+}
+
 /* ---- Inference of a PointNet layer, fused: per centre i, max over its neighbours j of
    W3 relu(W2 relu(P_j + R (pos_j - c_i)) + b2), plus b3 (the eval MLP of a set abstraction with
    BatchNorm folded in; P_j = W1x x_j + b1 per point and R = W1rel, both float32, computed by the
@@ -340,7 +510,6 @@ LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_stor
    to bf16 (nearest even), the output too. Centres are split over `threads` POSIX threads; every
    centre is computed alone, so the result does not depend on the thread count. */
 #if defined(__AVX512F__) && defined(__AVX512BF16__)
-#include <pthread.h>
 #define PN_FUSED 1
 typedef struct {
     const int64_t *rows, *nbr; int64_t lo, hi, k;
@@ -502,6 +671,9 @@ def _build() -> ctypes.CDLL | None:
         getattr(lib, name).argtypes = [ptr, ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr]
     lib.tfn_pointnet_max_bf16.argtypes = [ptr, i64, ptr, i64] + [ptr] * 8 + [i64] * 4 + [ptr]
     lib.tfn_pointnet_max_bf16.restype = i64
+    f64 = ctypes.c_double
+    lib.tfn_bn_relu_forward.argtypes = [ptr, i64, i64, i64, ptr, ptr, f64, i64, ptr, ptr, ptr, ptr, ptr]
+    lib.tfn_bn_relu_backward.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr]
     return lib
 
 
@@ -586,6 +758,47 @@ def pointnet_max_bf16(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: 
         p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
         c1, c2, c3, int(threads), out.data_ptr())
     return out if done else None
+
+
+def bn_relu_forward(z, gamma, beta, eps: float, threads: int):
+    """Training BatchNorm + ReLU of z (M, C) contiguous float32/bfloat16 CPU: -> (y (M, C) in z's
+    dtype, mean (C,), biased var (C,) float64, a, b (C,) float32: y = max(0, z a + b))."""
+    import torch
+
+    m, c = z.shape
+    bf16 = _dtype_flag(z)
+    gamma, beta = gamma.detach().float().contiguous(), beta.detach().float().contiguous()
+    y = torch.empty_like(z)
+    mean, var = torch.empty(c, dtype=torch.float64), torch.empty(c, dtype=torch.float64)
+    a, b = torch.empty(c), torch.empty(c)
+    library().tfn_bn_relu_forward(z.data_ptr(), m, c, bf16, gamma.data_ptr(), beta.data_ptr(), float(eps),
+                                  int(threads), y.data_ptr(), mean.data_ptr(), var.data_ptr(), a.data_ptr(),
+                                  b.data_ptr())
+    return y, mean, var, a, b
+
+
+def bn_relu_backward(gy, z, gamma, mean, invstd, a, b, threads: int):
+    """The backward of bn_relu_forward: gy, z (M, C) one dtype; gamma, mean, invstd, a, b (C,)
+    float32 -> (dz (M, C) in z's dtype, dgamma (C,), dbeta (C,) float64)."""
+    import torch
+
+    m, c = z.shape
+    bf16 = _dtype_flag(z)
+    gy = gy.to(z.dtype).contiguous()
+    gamma = gamma.detach().float().contiguous()
+    dz = torch.empty_like(z)
+    dgamma, dbeta = torch.empty(c, dtype=torch.float64), torch.empty(c, dtype=torch.float64)
+    library().tfn_bn_relu_backward(gy.data_ptr(), z.data_ptr(), m, c, bf16, gamma.data_ptr(), mean.data_ptr(),
+                                   invstd.data_ptr(), a.data_ptr(), b.data_ptr(), int(threads), dz.data_ptr(),
+                                   dgamma.data_ptr(), dbeta.data_ptr())
+    return dz, dgamma, dbeta
+
+
+def _dtype_flag(t) -> int:
+    name = str(t.dtype).split(".")[-1]
+    if name not in MAX_OVER_K_DTYPES or not t.is_contiguous() or t.device.type != "cpu" or t.ndim != 2:
+        raise ValueError(f"expected a contiguous 2-D float32/bfloat16 CPU tensor, got {t.dtype} {tuple(t.shape)}")
+    return int(name == "bfloat16")
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0, index_order: bool = False):
