@@ -250,11 +250,13 @@ def test_inference_path_equals_the_autograd_eval_path(bf16):
         modules.PointNetConv.INFERENCE_BLOCK_ELEMENTS = old
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_fused_linear_max_matches_dense_product_then_max(dtype):
+@pytest.mark.parametrize("dtype,cout", [(torch.float32, 40), (torch.bfloat16, 40), (torch.bfloat16, 64)])
+def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
     """max_k(x W^T) without the (M, K, C_out) product: the same maxima and the same gradients as
-    the dense product followed by max(dim) (float32: 1e-5 relative, summation order; bf16: equal
-    in these small sizes, 1e-2 allowed for the float32 accumulation vs bf16 products)."""
+    the dense product followed by max(dim). float32: 1e-5 relative (summation order). bf16 with 40
+    outputs (blocked matmuls + C max): equal maxima; with 64 (the register kernel, float32 sums
+    rounded once, 13 rows: a padded 4-row tile) against the float32 product: maxima within one bf16
+    rounding (2^-8 relative), gradients 1e-2 of the scale (bf16 rounding of the gradients)."""
     from tfn import modules, native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
@@ -262,18 +264,25 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype):
     old = modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS
     modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS = 2000     # several forward blocks
     try:
-        x = torch.randn(50, 17, 24, generator=g).to(dtype).requires_grad_()
-        w = torch.randn(40, 24, generator=g).to(dtype).requires_grad_()
-        grad = torch.randn(50, 40, generator=g).to(dtype)
+        x = torch.randn(50, 13, 24, generator=g).to(dtype).requires_grad_()
+        w = torch.randn(cout, 24, generator=g).to(dtype).requires_grad_()
+        grad = torch.randn(50, cout, generator=g).to(dtype)
         y = modules.linear_max_over_neighbours(x, w)
         y.backward(grad)
         gx, gw = x.grad.clone(), w.grad.clone()
-        x.grad = w.grad = None
+        register_kernel = cout == 64 and dtype == torch.bfloat16
+        if register_kernel:      # its argmax is the float32 sums' one: the reference is float32
+            x, w, grad = (t.detach().float().requires_grad_(t.requires_grad) for t in (x, w, grad))
+        else:
+            x.grad = w.grad = None
         y_ref = torch.nn.functional.linear(x, w).max(dim=-2).values
         y_ref.backward(grad)
     finally:
         modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS = old
-    assert torch.equal(y, y_ref)
+    if register_kernel:
+        torch.testing.assert_close(y.float(), y_ref.detach(), rtol=2 ** -8, atol=0)
+    else:
+        assert torch.equal(y, y_ref)
     rtol = 1e-5 if dtype == torch.float32 else 1e-2
     torch.testing.assert_close(gx.float(), x.grad.float(), rtol=rtol, atol=rtol * float(x.grad.abs().max()))
     torch.testing.assert_close(gw.float(), w.grad.float(), rtol=rtol, atol=rtol * float(w.grad.abs().max()))

@@ -51,6 +51,8 @@ def _native_max_ok(x: torch.Tensor) -> bool:
 USE_NATIVE_MAX = True
 # eval PointNet layers in one native pass per neighbourhood when it builds (bf16; False: PyTorch)
 USE_NATIVE_FUSED_INFERENCE = True
+# the bf16 forward of the fused last Linear + max in one native pass (False: blocked matmuls + C max)
+USE_NATIVE_LINEAR_MAX_KERNEL = True
 # training BatchNorm + ReLU fused natively when it builds (False: PyTorch)
 USE_NATIVE_BN_RELU = True
 
@@ -70,13 +72,20 @@ class _LinearMaxOverNeighbours(torch.autograd.Function):
     def forward(ctx, x, w):
         m, k, _ = x.shape
         cout = w.shape[0]
-        y = torch.empty((m, cout), dtype=x.dtype)
-        arg = torch.empty((m, cout), dtype=torch.uint8)
-        wt = w.t()
-        rows = max(1, _LinearMaxOverNeighbours.BLOCK_ELEMENTS // (k * cout))
-        for lo in range(0, m, rows):
-            hi = min(m, lo + rows)
-            native.max_over_k(torch.matmul(x[lo:hi], wt), y[lo:hi], arg[lo:hi])
+        fused = None
+        if x.dtype == torch.bfloat16 and USE_NATIVE_LINEAR_MAX_KERNEL and w.shape[1] % 2 == 0:
+            # one pass in registers (AVX512-BF16), the maximum of the float32 sums
+            fused = native.linear_max_bf16(x, native.vnni_pairs(w), torch.get_num_threads())
+        if fused is not None:
+            y, arg = fused
+        else:
+            y = torch.empty((m, cout), dtype=x.dtype)
+            arg = torch.empty((m, cout), dtype=torch.uint8)
+            wt = w.t()
+            rows = max(1, _LinearMaxOverNeighbours.BLOCK_ELEMENTS // (k * cout))
+            for lo in range(0, m, rows):
+                hi = min(m, lo + rows)
+                native.max_over_k(torch.matmul(x[lo:hi], wt), y[lo:hi], arg[lo:hi])
         ctx.save_for_backward(x, w, arg)
         return y
 

@@ -624,6 +624,80 @@ int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr
     return 0;
 #endif
 }
+/* ---- y = max over k of x w^T with its argmax, x (m, k, cin) bf16, w as VNNI pairs [cin/2][cout][2]
+   (the forward of the fused last Linear + max of training): float32 accumulation in registers,
+   the maximum rounded to bf16 once; argmax: the first row attaining the maximum (a NaN wins).
+   Rows are split over threads; each neighbourhood is computed alone. */
+#ifdef PN_FUSED
+typedef struct { const uint16_t *x, *w; int64_t lo, hi, k, cin, cout; uint16_t *y; uint8_t *arg; } lm_job;
+
+static void *lm_run(void *p) {
+    lm_job *J = (lm_job *)p;
+    int64_t k = J->k, kp = (k + 3) / 4 * 4, cin = J->cin, cout = J->cout;
+    uint16_t *pad = (uint16_t *)malloc(sizeof(uint16_t) * kp * cin);
+    for (int64_t i = J->lo; i < J->hi; i++) {
+        const uint16_t *xi = J->x + i * k * cin;
+        if (kp != k) {                  /* pad to whole 4-row tiles with copies of the last row */
+            memcpy(pad, xi, sizeof(uint16_t) * k * cin);
+            for (int64_t r = k; r < kp; r++) memcpy(pad + r * cin, xi + (k - 1) * cin, sizeof(uint16_t) * cin);
+            xi = pad;
+        }
+        for (int64_t q0 = 0; q0 < cout; q0 += 64) {
+            __m512 best[4];
+            __m512i arg[4];
+            for (int q = 0; q < 4; q++) { best[q] = _mm512_set1_ps(-INFINITY); arg[q] = _mm512_setzero_si512(); }
+            for (int64_t r0 = 0; r0 < kp; r0 += 4) {
+                __m512 acc[4][4];
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++) acc[r][q] = _mm512_setzero_ps();
+                PN_TILE(xi, cin, J->w, cout, r0, q0, acc)
+                for (int r = 0; r < 4; r++)
+                    for (int q = 0; q < 4; q++) {
+                        __mmask16 take = _mm512_cmp_ps_mask(acc[r][q], best[q], _CMP_GT_OQ)
+                            | (_mm512_cmp_ps_mask(acc[r][q], acc[r][q], _CMP_UNORD_Q)
+                               & _mm512_cmp_ps_mask(best[q], best[q], _CMP_ORD_Q));
+                        best[q] = _mm512_mask_mov_ps(best[q], take, acc[r][q]);
+                        arg[q] = _mm512_mask_mov_epi32(arg[q], take, _mm512_set1_epi32((int)(r0 + r < k ? r0 + r : k - 1)));
+                    }
+            }
+            for (int q = 0; q < 4; q++) {
+                _mm256_storeu_si256((__m256i *)(J->y + i * cout + q0 + 16 * q), (__m256i)_mm512_cvtneps_pbh(best[q]));
+                _mm_storeu_si128((__m128i *)(J->arg + i * cout + q0 + 16 * q), _mm512_cvtepi32_epi8(arg[q]));
+            }
+        }
+    }
+    free(pad);
+    return NULL;
+}
+#endif
+
+/* returns 0 when this build has no kernel (no AVX512-BF16) or the sizes do not fit (cout % 64,
+   cin % 2, k in 1..255) */
+int64_t tfn_linear_max_bf16(const uint16_t *x, int64_t m, int64_t k, int64_t cin, const uint16_t *w,
+                            int64_t cout, int64_t threads, uint16_t *y, uint8_t *arg) {
+#ifdef PN_FUSED
+    if (cout % 64 || cin % 2 || k < 1 || k > 255) return 0;
+    if (threads < 1) threads = 1;
+    if (threads > 16) threads = 16;
+    if (threads > m) threads = m > 0 ? m : 1;
+    lm_job jobs[16];
+    pthread_t tid[16];
+    for (int64_t t = 0; t < threads; t++) {
+        lm_job j = {x, w, m * t / threads, m * (t + 1) / threads, k, cin, cout, y, arg};
+        jobs[t] = j;
+    }
+    int64_t started = 0;
+    for (int64_t t = 1; t < threads; t++)
+        if (pthread_create(&tid[t], NULL, lm_run, &jobs[t]) == 0) started = t; else break;
+    lm_run(&jobs[0]);
+    for (int64_t t = 1; t <= started; t++) pthread_join(tid[t], NULL);
+    for (int64_t t = started + 1; t < threads; t++) lm_run(&jobs[t]);
+    return 1;
+#else
+    (void)x; (void)m; (void)k; (void)cin; (void)w; (void)cout; (void)threads; (void)y; (void)arg;
+    return 0;
+#endif
+}
 """
 
 _BUILD_TAG = "O3 no-fp-contract pthread march=native|plain"   # part of the cache key
@@ -671,6 +745,8 @@ def _build() -> ctypes.CDLL | None:
         getattr(lib, name).argtypes = [ptr, ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr]
     lib.tfn_pointnet_max_bf16.argtypes = [ptr, i64, ptr, i64] + [ptr] * 8 + [i64] * 4 + [ptr]
     lib.tfn_pointnet_max_bf16.restype = i64
+    lib.tfn_linear_max_bf16.argtypes = [ptr, i64, i64, i64, ptr, i64, i64, ptr, ptr]
+    lib.tfn_linear_max_bf16.restype = i64
     f64 = ctypes.c_double
     lib.tfn_bn_relu_forward.argtypes = [ptr, i64, i64, i64, ptr, ptr, f64, i64, ptr, ptr, ptr, ptr, ptr]
     lib.tfn_bn_relu_backward.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr]
@@ -758,6 +834,30 @@ def pointnet_max_bf16(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: 
         p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
         c1, c2, c3, int(threads), out.data_ptr())
     return out if done else None
+
+
+def vnni_pairs(w):
+    """(cout, cin) weight -> (cin / 2, cout, 2) bfloat16, the layout of the AVX512-BF16 kernels: for
+    each pair of inputs, every output's two weights side by side."""
+    return w.detach().to(__import__("torch").bfloat16).t().reshape(w.shape[1] // 2, 2, w.shape[0]) \
+        .permute(0, 2, 1).contiguous()
+
+
+def linear_max_bf16(x, w_pairs, threads: int):
+    """max over K of x @ w.T with the argmax: x (M, K, Cin) contiguous bf16 CPU, w_pairs from
+    vnni_pairs(w) -> (y (M, Cout) bf16, arg (M, Cout) uint8), or None where this build or these
+    sizes have no kernel."""
+    import torch
+
+    m, k, cin = x.shape
+    cout = w_pairs.shape[1]
+    if x.dtype != torch.bfloat16 or not x.is_contiguous() or w_pairs.shape != (cin // 2, cout, 2):
+        raise ValueError(f"linear_max_bf16: bad input {x.dtype} {tuple(x.shape)}, {tuple(w_pairs.shape)}")
+    y = torch.empty((m, cout), dtype=torch.bfloat16)
+    arg = torch.empty((m, cout), dtype=torch.uint8)
+    done = library().tfn_linear_max_bf16(x.data_ptr(), m, k, cin, w_pairs.data_ptr(), cout, int(threads),
+                                         y.data_ptr(), arg.data_ptr())
+    return (y, arg) if done else None
 
 
 def bn_relu_forward(z, gamma, beta, eps: float, threads: int):
