@@ -270,7 +270,8 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
         y = modules.linear_max_over_neighbours(x, w)
         y.backward(grad)
         gx, gw = x.grad.clone(), w.grad.clone()
-        register_kernel = cout == 64 and dtype == torch.bfloat16
+        register_kernel = cout == 64 and dtype == torch.bfloat16 and native.linear_max_bf16(
+            x.detach(), native.vnni_pairs(w), 1) is not None            # this CPU has AVX512-BF16
         if register_kernel:      # its argmax is the float32 sums' one: the reference is float32
             x, w, grad = (t.detach().float().requires_grad_(t.requires_grad) for t in (x, w, grad))
         else:
@@ -434,3 +435,45 @@ def test_fused_batch_norm_relu_matches_pytorch(dtype):
     for name, ours, ref in zip(("y", "dz", "dgamma", "dbeta", "running_mean", "running_var"), *results):
         scale = float(ref.abs().max())
         assert float((ours - ref).abs().max()) <= tol * scale, name
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_native_grouped_first_layer_matches_gather_and_matmul(dtype):
+    """z = p[j] + r (pos_j - c_i) on the neighbour rows of some centres (natively, rows split over
+    three threads) against gather + matmul in float64: values and the gradients of p (a scatter)
+    and r. float32: 1e-5 of the scale (summation order); bf16 output/gradient: 2^-8 relative per
+    element (one rounding) and 1e-2 of the scale for the gradients summed from bf16 rows."""
+    from tfn import modules, native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(8)
+    np_, nc, k, c = 200, 40, 7, 32
+    pos = torch.rand(np_, 3, generator=g)
+    centres = torch.rand(nc, 3, generator=g)
+    nbr = torch.randint(0, np_, (nc, k), generator=g)
+    rows = torch.tensor([0, 3, 4, 9, 17, 18, 30, 39])
+    p = torch.randn(np_, c, generator=g, requires_grad=True)
+    r = torch.randn(c, 3, generator=g, requires_grad=True)
+    grad = torch.randn(len(rows), k, c, generator=g).to(dtype)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        z = modules._GroupedFirstLayer.apply(p, r, pos, centres, nbr, rows, dtype)
+        z.backward(grad)
+    finally:
+        torch.set_num_threads(threads)
+    p64, r64 = p.detach().double().requires_grad_(), r.detach().double().requires_grad_()
+    rel = (pos[nbr[rows]] - centres[rows][:, None]).double()
+    ref = p64[nbr[rows]] + rel @ r64.t()
+    ref.backward(grad.double())
+    assert z.dtype == dtype and z.shape == (len(rows), k, c)
+    if dtype == torch.float32:
+        torch.testing.assert_close(z.double(), ref.detach(), rtol=0, atol=1e-5 * float(ref.detach().abs().max()))
+        tol = 1e-5
+    else:
+        torch.testing.assert_close(z.double(), ref.detach(), rtol=2 ** -8, atol=1e-6)
+        tol = 1e-2
+    for ours, want in ((p.grad, p64.grad), (r.grad, r64.grad)):
+        torch.testing.assert_close(ours.double(), want, rtol=0, atol=tol * float(want.abs().max()))
+    with pytest.raises(ValueError, match="nbr indices"):
+        native.grouped_affine(p, r, pos, centres, nbr + np_, rows, dtype, 1)

@@ -53,6 +53,8 @@ USE_NATIVE_MAX = True
 USE_NATIVE_FUSED_INFERENCE = True
 # the bf16 forward of the fused last Linear + max in one native pass (False: blocked matmuls + C max)
 USE_NATIVE_LINEAR_MAX_KERNEL = True
+# the first Linear of a PointNet layer in training from its per-point part, natively (False: PyTorch)
+USE_NATIVE_GROUPED_FIRST_LAYER = True
 # training BatchNorm + ReLU fused natively when it builds (False: PyTorch)
 USE_NATIVE_BN_RELU = True
 
@@ -109,6 +111,27 @@ def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
     if not x.requires_grad:
         return x.amax(dim=-2)
     return _MaxOverNeighbours.apply(x)
+
+
+class _GroupedFirstLayer(torch.autograd.Function):
+    """The first Linear of a PointNet layer on its neighbour rows from the per-point part p = W_x x
+    (Np, C) and r = W_rel (C, 3): z[t, q] = p[j] + r (pos_j - c_i), i = rows[t], j = nbr[i, q], in one
+    native pass (tfn.native.grouped_affine) instead of a gather, a concatenation and a K = 6 matmul;
+    its backward scatters into p and reduces into r. float32 arithmetic, z in the compute dtype."""
+
+    @staticmethod
+    def forward(ctx, p, r, pos, centres, nbr, rows, dtype):
+        threads = torch.get_num_threads()
+        z = native.grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads)
+        ctx.save_for_backward(pos, centres, nbr, rows)
+        ctx.num_points, ctx.threads, ctx.p_dtype, ctx.r_dtype = p.shape[0], threads, p.dtype, r.dtype
+        return z
+
+    @staticmethod
+    def backward(ctx, grad):
+        pos, centres, nbr, rows = ctx.saved_tensors
+        dp, dr = native.grouped_affine_backward(grad, pos, centres, nbr, rows, ctx.num_points, ctx.threads)
+        return dp.to(ctx.p_dtype), dr.to(ctx.r_dtype), None, None, None, None, None
 
 
 class _BatchNormReLU(torch.autograd.Function):
@@ -290,6 +313,8 @@ class PointNetConv(nn.Module):
             out = self._fused_inference(x, pos, centres, nbr, centre_valid)
             if out is not None:
                 return out
+        if USE_NATIVE_GROUPED_FIRST_LAYER and pos.device.type == "cpu" and native.library() is not None:
+            return self._native_grouped(x, pos, centres, nbr, centre_valid)
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
         if split:
             c = x.shape[-1]
@@ -310,6 +335,33 @@ class PointNetConv(nn.Module):
             return out
         h = nn_(grouped, first_applied=split, skip_last=True)                      # (B, S, K, C_hidden)
         return linear_max_over_neighbours(h.flatten(0, 1), w_last).unflatten(0, h.shape[:2]) + bias
+
+    def _native_grouped(self, x, pos, centres, nbr, centre_valid):
+        """The training (or grad-enabled) forward with the first layer from its per-point part
+        (_GroupedFirstLayer), the hidden layers, and the fused last Linear + max."""
+        nn_ = self.local_nn
+        dt = nn_.compute_dtype
+        b, n = pos.shape[:2]
+        s, k = nbr.shape[1:]
+        w1 = nn_.lins[0].weight
+        c = 0 if x is None else x.shape[-1]
+        if c:
+            p = nn.functional.linear(x.reshape(b * n, c).to(dt), w1[:, :c].to(dt)).float()
+        else:
+            p = w1.new_zeros(b * n, w1.shape[0])
+        if nn_.norms is None:                    # with BatchNorm the first bias cancels (MLP)
+            p = p + nn_.lins[0].bias.float()
+        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k).contiguous()
+        rows = centre_valid.reshape(-1).nonzero().squeeze(1)
+        z = _GroupedFirstLayer.apply(p, w1[:, c:].float(), pos.reshape(b * n, 3).float().contiguous(),
+                                     centres.reshape(b * s, 3).float().contiguous(), flat_nbr, rows, dt)
+        h = nn_(z, first_applied=True, skip_last=True)                           # (M, K, C_hidden)
+        y = linear_max_over_neighbours(h, nn_.lins[-1].weight.to(dt)) + nn_.lins[-1].bias.to(dt)
+        if len(rows) == b * s:
+            return y.reshape(b, s, -1)
+        out = y.new_zeros(b * s, y.shape[-1])
+        out[rows] = y
+        return out.reshape(b, s, -1)
 
     def _group(self, feats, pos, centres, nbr, split):
         """-> (B, S, K, C) MLP input rows [x_j, pos_j - c_i] (with `split`: the first Linear's
@@ -427,6 +479,10 @@ class FPModule(nn.Module):
 
     forward(x_coarse (B, S, C), x_skip (B, N, C_s) or None, valid (B, N), idx/weights (B, N, k)
     or None when the coarse level is one global feature per cloud) -> (B, N, C_out).
+
+    The first Linear is applied before the interpolation, on the coarse level: W [interp(x), s] =
+    interp(W_x x) + W_s s, since the interpolation is linear (the same function, the big matmul on
+    S rows instead of N; for the global feature on one row per cloud instead of N).
     """
 
     def __init__(self, k: int, mlp: MLP, skip: bool = True):
@@ -435,12 +491,22 @@ class FPModule(nn.Module):
         self.nn = mlp
 
     def forward(self, x_coarse, x_skip, valid, idx=None, weights=None):
+        nn_ = self.nn
+        want = x_coarse.shape[-1] + (x_skip.shape[-1] if self.skip and x_skip is not None else 0)
+        if want != nn_.channels[0]:
+            raise ValueError(f"{nn_!r} expects {nn_.channels[0]} input channels, got {want}")
+        dt = nn_.compute_dtype
+        w = nn_.lins[0].weight.to(dt)
+        c = x_coarse.shape[-1]
+        h = nn.functional.linear(x_coarse.to(dt), w[:, :c])                     # (B, S, C1)
         if idx is None:
             if x_coarse.shape[1] != 1:
                 raise ValueError("FPModule without neighbour indices needs one coarse point per cloud")
-            h = x_coarse.expand(-1, valid.shape[1], -1)
+            h = h.expand(-1, valid.shape[1], -1)
         else:
-            h = interpolate(x_coarse, idx, weights)
+            h = interpolate(h, idx, weights)
         if self.skip and x_skip is not None:
-            h = torch.cat([h, x_skip.to(h.dtype)], -1)
-        return self.nn(h, valid)
+            h = h + nn.functional.linear(x_skip.to(dt), w[:, c:])
+        if nn_.norms is None:                    # with BatchNorm the first bias cancels (MLP)
+            h = h + nn_.lins[0].bias.to(dt)
+        return nn_(h, valid, first_applied=True)

@@ -500,6 +500,108 @@ void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, i
     free(s); free(sums); free(scale);
 }
 
+
+/* ---- The first Linear of a PointNet layer on the neighbour rows, from its per-point part:
+   z[t, q] = P[j] + R (pos[j] - centre[i]) with i = rows[t], j = nbr[i, q] (P (np, c) and R as
+   (3, c) float32; z (m, k, c) in T), and its backward: dP[j] += dz[t, q], dR += dz[t, q] rel^T
+   (float32; per-thread sums combined in thread order: deterministic for a thread count). One
+   pass that writes z, instead of gathering, concatenating and a K = 3..6 matmul. */
+typedef struct {
+    const float *p, *r, *pos, *centres; const int64_t *nbr, *rows; const void *dz; void *z;
+    int64_t lo, hi, k, c, np; float *dp, *dr;
+} ga_job;
+
+#define GROUPED_AFFINE(SUF, T, LOAD, STORE)                                                     \
+static void *ga_fwd_##SUF(void *arg) {                                                         \
+    ga_job *J = (ga_job *)arg;                                                                 \
+    int64_t k = J->k, c = J->c;                                                                \
+    const float *r0 = J->r, *r1 = J->r + c, *r2 = J->r + 2 * c;                                \
+    for (int64_t t = J->lo; t < J->hi; t++) {                                                  \
+        int64_t i = J->rows[t];                                                                \
+        const float *ci = J->centres + 3 * i;                                                  \
+        for (int64_t q = 0; q < k; q++) {                                                      \
+            int64_t j = J->nbr[i * k + q];                                                     \
+            float rx = J->pos[3 * j] - ci[0], ry = J->pos[3 * j + 1] - ci[1], rz = J->pos[3 * j + 2] - ci[2]; \
+            const float *pj = J->p + j * c;                                                    \
+            T *zr = (T *)J->z + (t * k + q) * c;                                               \
+            for (int64_t a = 0; a < c; a++)                                                    \
+                zr[a] = STORE(((pj[a] + r0[a] * rx) + r1[a] * ry) + r2[a] * rz);               \
+        }                                                                                      \
+    }                                                                                          \
+    return NULL;                                                                               \
+}                                                                                              \
+static void *ga_bwd_##SUF(void *arg) {                                                         \
+    ga_job *J = (ga_job *)arg;                                                                 \
+    int64_t k = J->k, c = J->c;                                                                \
+    float *d0 = J->dr, *d1 = J->dr + c, *d2 = J->dr + 2 * c;                                   \
+    memset(J->dp, 0, sizeof(float) * J->np * c);                                               \
+    memset(J->dr, 0, sizeof(float) * 3 * c);                                                   \
+    for (int64_t t = J->lo; t < J->hi; t++) {                                                  \
+        int64_t i = J->rows[t];                                                                \
+        const float *ci = J->centres + 3 * i;                                                  \
+        for (int64_t q = 0; q < k; q++) {                                                      \
+            int64_t j = J->nbr[i * k + q];                                                     \
+            float rx = J->pos[3 * j] - ci[0], ry = J->pos[3 * j + 1] - ci[1], rz = J->pos[3 * j + 2] - ci[2]; \
+            float *dpj = J->dp + j * c;                                                        \
+            const T *g = (const T *)J->dz + (t * k + q) * c;                                   \
+            for (int64_t a = 0; a < c; a++) {                                                  \
+                float v = LOAD(g[a]);                                                          \
+                dpj[a] += v;                                                                   \
+                d0[a] += v * rx; d1[a] += v * ry; d2[a] += v * rz;                             \
+            }                                                                                  \
+        }                                                                                      \
+    }                                                                                          \
+    return NULL;                                                                               \
+}
+GROUPED_AFFINE(f32, float, f32_load, f32_store)
+GROUPED_AFFINE(bf16, uint16_t, bf16_load, bf16_store_rne)
+
+static int64_t ga_parallel(void *(*fn)(void *), ga_job t, int64_t m, int64_t threads, float *scratch) {
+    if (threads < 1) threads = 1;
+    if (threads > 16) threads = 16;
+    if (threads > m / 64 + 1) threads = m / 64 + 1;
+    ga_job jobs[16];
+    pthread_t tid[16];
+    for (int64_t n = 0; n < threads; n++) {
+        jobs[n] = t;
+        jobs[n].lo = m * n / threads; jobs[n].hi = m * (n + 1) / threads;
+        if (scratch) {                     /* thread n: dp (np * c), then dr (3 * c) */
+            jobs[n].dp = scratch + n * (t.np + 3) * t.c;
+            jobs[n].dr = jobs[n].dp + t.np * t.c;
+        }
+    }
+    int64_t started = 0;
+    for (int64_t n = 1; n < threads; n++)
+        if (pthread_create(&tid[n], NULL, fn, &jobs[n]) == 0) started = n; else break;
+    fn(&jobs[0]);
+    for (int64_t n = 1; n <= started; n++) pthread_join(tid[n], NULL);
+    for (int64_t n = started + 1; n < threads; n++) fn(&jobs[n]);
+    return threads;
+}
+
+void tfn_grouped_affine(const float *p, const float *r, const float *pos, const float *centres,
+                        const int64_t *nbr, const int64_t *rows, int64_t m, int64_t k, int64_t c,
+                        int64_t bf16, int64_t threads, void *z) {
+    ga_job t = {p, r, pos, centres, nbr, rows, NULL, z, 0, 0, k, c, 0, NULL, NULL};
+    ga_parallel(bf16 ? ga_fwd_bf16 : ga_fwd_f32, t, m, threads, NULL);
+}
+
+/* dp (np, c) and dr (3, c) float32 are written (not accumulated into) */
+void tfn_grouped_affine_backward(const void *dz, const float *pos, const float *centres,
+                                 const int64_t *nbr, const int64_t *rows, int64_t m, int64_t k, int64_t c,
+                                 int64_t np, int64_t bf16, int64_t threads, float *dp, float *dr) {
+    int64_t cap = threads < 1 ? 1 : threads > 16 ? 16 : threads;
+    float *scratch = (float *)malloc(sizeof(float) * cap * (np + 3) * c);
+    ga_job t = {NULL, NULL, pos, centres, nbr, rows, dz, NULL, 0, 0, k, c, np, NULL, NULL};
+    int64_t used = ga_parallel(bf16 ? ga_bwd_bf16 : ga_bwd_f32, t, m, threads, scratch);
+    for (int64_t e = 0; e < (np + 3) * c; e++) {
+        float v = 0.0f;
+        for (int64_t n = 0; n < used; n++) v += scratch[n * (np + 3) * c + e];
+        if (e < np * c) dp[e] = v; else dr[e - np * c] = v;
+    }
+    free(scratch);
+}
+
 /* ---- Inference of a PointNet layer, fused: per centre i, max over its neighbours j of
    W3 relu(W2 relu(P_j + R (pos_j - c_i)) + b2), plus b3 (the eval MLP of a set abstraction with
    BatchNorm folded in; P_j = W1x x_j + b1 per point and R = W1rel, both float32, computed by the
@@ -747,6 +849,8 @@ def _build() -> ctypes.CDLL | None:
     lib.tfn_pointnet_max_bf16.restype = i64
     lib.tfn_linear_max_bf16.argtypes = [ptr, i64, i64, i64, ptr, i64, i64, ptr, ptr]
     lib.tfn_linear_max_bf16.restype = i64
+    lib.tfn_grouped_affine.argtypes = [ptr] * 6 + [i64] * 5 + [ptr]
+    lib.tfn_grouped_affine_backward.argtypes = [ptr] * 5 + [i64] * 6 + [ptr, ptr]
     f64 = ctypes.c_double
     lib.tfn_bn_relu_forward.argtypes = [ptr, i64, i64, i64, ptr, ptr, f64, i64, ptr, ptr, ptr, ptr, ptr]
     lib.tfn_bn_relu_backward.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr]
@@ -858,6 +962,49 @@ def linear_max_bf16(x, w_pairs, threads: int):
     done = library().tfn_linear_max_bf16(x.data_ptr(), m, k, cin, w_pairs.data_ptr(), cout, int(threads),
                                          y.data_ptr(), arg.data_ptr())
     return (y, arg) if done else None
+
+
+def grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads: int):
+    """z (M, K, C) in `dtype` (float32/bfloat16): z[t, q] = p[j] + r (pos[j] - centres[i]) with
+    i = rows[t], j = nbr[i, q]; p (Np, C) and r (C, 3) float32, pos (Np, 3), centres (Nc, 3) float32,
+    nbr (Nc, K) and rows (M,) int64, all contiguous CPU."""
+    import torch
+
+    m, (nc, k), c = rows.shape[0], nbr.shape, p.shape[1]
+    _check_grouped(pos, centres, nbr, rows, p.shape[0])
+    p, rt = p.detach().float().contiguous(), r.detach().float().t().contiguous()
+    z = torch.empty((m, k, c), dtype=dtype)
+    library().tfn_grouped_affine(p.data_ptr(), rt.data_ptr(), pos.data_ptr(), centres.data_ptr(), nbr.data_ptr(),
+                                 rows.data_ptr(), m, k, c, _dtype_flag(z.view(m * k, c)), int(threads), z.data_ptr())
+    return z
+
+
+def grouped_affine_backward(dz, pos, centres, nbr, rows, num_points: int, threads: int):
+    """The gradients of grouped_affine: dz (M, K, C) -> (dp (Np, C), dr (C, 3)) float32."""
+    import torch
+
+    m, k, c = dz.shape
+    _check_grouped(pos, centres, nbr, rows, num_points)
+    dz = dz.contiguous()
+    dp, dr = torch.empty((num_points, c)), torch.empty((3, c))
+    library().tfn_grouped_affine_backward(dz.data_ptr(), pos.data_ptr(), centres.data_ptr(), nbr.data_ptr(),
+                                          rows.data_ptr(), m, k, c, num_points, _dtype_flag(dz.view(m * k, c)),
+                                          int(threads), dp.data_ptr(), dr.data_ptr())
+    return dp, dr.t()
+
+
+def _check_grouped(pos, centres, nbr, rows, num_points):
+    import torch
+
+    for t, dt in ((pos, torch.float32), (centres, torch.float32), (nbr, torch.int64), (rows, torch.int64)):
+        if t.dtype != dt or not t.is_contiguous() or t.device.type != "cpu":
+            raise ValueError(f"grouped_affine: expected contiguous CPU {dt}, got {t.dtype} {tuple(t.shape)}")
+    if pos.shape != (num_points, 3) or centres.shape[1:] != (3,) or nbr.shape[0] != centres.shape[0]:
+        raise ValueError(f"grouped_affine: shapes pos {tuple(pos.shape)}, centres {tuple(centres.shape)}, "
+                         f"nbr {tuple(nbr.shape)} do not fit {num_points} points")
+    for t, bound, name in ((nbr, num_points, "nbr"), (rows, centres.shape[0], "rows")):   # the C reads them
+        if t.numel() and (int(t.min()) < 0 or int(t.max()) >= bound):
+            raise ValueError(f"grouped_affine: {name} indices outside [0, {bound})")
 
 
 def bn_relu_forward(z, gamma, beta, eps: float, threads: int):
