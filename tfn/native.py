@@ -1,12 +1,22 @@
-"""Optional native kernels for sampling and neighbour search (C, compiled on first use, via ctypes).
+"""Optional native kernels (C, compiled on first use, loaded with ctypes) for this CPU.
 
-The PyTorch versions in tfn.pointops are the reference; these compute the same indices for one
-cloud at a time (float32 squared distances summed x, y, z in order, no FMA contraction; ties broken
-by the lower index) in a few milliseconds instead of the ~100 ms of per-sample Python loops, which
-matters for the rollout latency. The library is built with the system C compiler (`cc`, override
-with $CC; -march=native when available) into $TFN_CACHE or ~/.cache/tfn; without a compiler
-everything falls back to PyTorch.
-Set TFN_NATIVE=0 to disable.
+- Sampling and neighbour search (`fps`, `knn`): the PyTorch versions in tfn.pointops are the
+  reference; these compute the same indices for one cloud at a time (float32 squared distances
+  summed x, y, z in order, no FMA contraction; ties broken by the lower index) in about a
+  millisecond instead of the ~100 ms of per-sample Python loops (the rollout latency).
+- Max over neighbours and the fused last Linear + max of training (`max_over_k`,
+  `linear_max_bf16`, `linear_max_backward`).
+- Training BatchNorm + ReLU (`bn_relu_forward/backward`) and the first Linear of a PointNet layer
+  from its per-point part (`grouped_affine`): fewer passes over the (S * K, C) activations, which
+  are memory bound here.
+- The whole eval PointNet layer per neighbourhood (`pointnet_max_bf16`), activations in cache.
+
+The bf16 matmul kernels need AVX512-BF16 (they report "not available" otherwise and the callers
+use PyTorch); the others are plain C that the compiler vectorises. Parallel kernels split rows
+over POSIX threads (torch's thread count); each output row or per-thread partial sum is computed
+in a fixed order, so results are deterministic for a thread count. The library is built with the
+system C compiler (`cc`, override with $CC; -march=native when available) into $TFN_CACHE or
+~/.cache/tfn; without a compiler everything falls back to PyTorch. Set TFN_NATIVE=0 to disable.
 """
 from __future__ import annotations
 
