@@ -342,6 +342,25 @@ LINEAR_MAX_BACKWARD(tfn_linear_max_backward_f32, float, f32_load, f32_store)
 LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_store_rne)
 
 
+/* ---- Threads: run fn on jobs[0..n) (each job a struct of `size` bytes), jobs 1.. on new POSIX
+   threads and job 0 on the caller's; a job whose thread cannot start runs on the caller's too. */
+#define MAX_THREADS 16
+static void run_jobs(void *(*fn)(void *), void *jobs, size_t size, int64_t n) {
+    pthread_t tid[MAX_THREADS];
+    int64_t started = 0;
+    for (int64_t k = 1; k < n; k++)
+        if (pthread_create(&tid[k], NULL, fn, (char *)jobs + k * size) == 0) started = k; else break;
+    fn(jobs);
+    for (int64_t k = 1; k <= started; k++) pthread_join(tid[k], NULL);
+    for (int64_t k = started + 1; k < n; k++) fn((char *)jobs + k * size);
+}
+/* how many threads for `work` items, at least `grain` items each, at most `threads` and MAX_THREADS */
+static int64_t thread_count(int64_t threads, int64_t work, int64_t grain) {
+    int64_t n = threads < 1 ? 1 : threads > MAX_THREADS ? MAX_THREADS : threads;
+    int64_t most = work / grain + 1;
+    return n < most ? n : most;
+}
+
 /* ---- BatchNorm (training: batch statistics) + ReLU over z (m, c) row-major, fused: the forward
    reads z twice (statistics, then y = max(0, z a + b) with a = gamma * invstd, b = beta - mean a),
    the backward twice (sums, then dz), instead of the five and eight passes over memory of separate
@@ -350,7 +369,6 @@ LINEAR_MAX_BACKWARD(tfn_linear_max_backward_bf16, uint16_t, bf16_load, bf16_stor
    ReLU mask of the backward is recomputed from z with the forward's arithmetic, so it is the same.
    Rows are split over `threads` POSIX threads (the sums combined in thread order: deterministic
    for a given thread count). */
-#define BN_MAX_THREADS 16
 #define BN_BLOCK 64
 typedef struct {
     const void *z, *gy; void *out; int64_t lo, hi, c;
@@ -358,29 +376,35 @@ typedef struct {
     double *s1, *s2;                       /* per-thread sums (c each) */
 } bn_job;
 
+/* J->s1[j], J->s2[j] = the sums over rows lo..hi of E1 and E2, expressions of row r and channel j
+   after the statements PREP (c: the channel count): float32 within blocks of BN_BLOCK rows, double
+   across blocks; the inner loop runs over channels and vectorises */
+#define BLOCKED_SUMS(J, PREP, E1, E2)                                                           \
+    do {                                                                                       \
+        int64_t c = (J)->c;                                                                    \
+        float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c); \
+        for (int64_t j = 0; j < c; j++) { (J)->s1[j] = 0.0; (J)->s2[j] = 0.0; }                \
+        for (int64_t r0 = (J)->lo; r0 < (J)->hi; r0 += BN_BLOCK) {                             \
+            int64_t r1 = r0 + BN_BLOCK < (J)->hi ? r0 + BN_BLOCK : (J)->hi;                    \
+            for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                    \
+            for (int64_t r = r0; r < r1; r++)                                                  \
+                for (int64_t j = 0; j < c; j++) {                                              \
+                    PREP                                                                       \
+                    f1[j] += (E1);                                                             \
+                    f2[j] += (E2);                                                             \
+                }                                                                              \
+            for (int64_t j = 0; j < c; j++) { (J)->s1[j] += f1[j]; (J)->s2[j] += f2[j]; }      \
+        }                                                                                      \
+        free(f1); free(f2);                                                                    \
+    } while (0)
+
 /* the four passes, for T = float (f32) and uint16_t holding bfloat16 bits (bf16); the inner loops
    run over channels (contiguous) and vectorise */
 #define BN_PASSES(SUF, T, LOAD, STORE)                                                          \
 static void *bn_stats_##SUF(void *arg) {     /* sums of (z - shift), (z - shift)^2 */          \
     bn_job *J = (bn_job *)arg;                                                                 \
-    int64_t c = J->c;                                                                          \
     const T *z = (const T *)J->z;                                                              \
-    float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c);  \
-    for (int64_t j = 0; j < c; j++) { J->s1[j] = 0.0; J->s2[j] = 0.0; }                        \
-    for (int64_t r0 = J->lo; r0 < J->hi; r0 += BN_BLOCK) {                                     \
-        int64_t r1 = r0 + BN_BLOCK < J->hi ? r0 + BN_BLOCK : J->hi;                            \
-        for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                        \
-        for (int64_t r = r0; r < r1; r++) {                                                    \
-            const T *zr = z + r * c;                                                           \
-            for (int64_t j = 0; j < c; j++) {                                                  \
-                float v = LOAD(zr[j]) - J->shift[j];                                           \
-                f1[j] += v;                                                                    \
-                f2[j] += v * v;                                                                \
-            }                                                                                  \
-        }                                                                                      \
-        for (int64_t j = 0; j < c; j++) { J->s1[j] += f1[j]; J->s2[j] += f2[j]; }              \
-    }                                                                                          \
-    free(f1); free(f2);                                                                        \
+    BLOCKED_SUMS(J, float v = LOAD(z[r * c + j]) - J->shift[j];, v, v * v);                    \
     return NULL;                                                                               \
 }                                                                                              \
 static void *bn_apply_##SUF(void *arg) {     /* y = max(0, z a + b) */                         \
@@ -399,25 +423,11 @@ static void *bn_apply_##SUF(void *arg) {     /* y = max(0, z a + b) */          
 }                                                                                              \
 static void *bn_grad_sums_##SUF(void *arg) { /* sums of g, g xhat; g = gy where z a + b > 0 */  \
     bn_job *J = (bn_job *)arg;                                                                 \
-    int64_t c = J->c;                                                                          \
     const float *a = J->a, *b = J->b, *mu = J->mean, *is = J->invstd;                          \
-    float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c);  \
-    for (int64_t j = 0; j < c; j++) { J->s1[j] = 0.0; J->s2[j] = 0.0; }                        \
-    for (int64_t r0 = J->lo; r0 < J->hi; r0 += BN_BLOCK) {                                     \
-        int64_t r1 = r0 + BN_BLOCK < J->hi ? r0 + BN_BLOCK : J->hi;                            \
-        for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                        \
-        for (int64_t r = r0; r < r1; r++) {                                                    \
-            const T *zr = (const T *)J->z + r * c, *gr = (const T *)J->gy + r * c;             \
-            for (int64_t j = 0; j < c; j++) {                                                  \
-                float zz = LOAD(zr[j]);                                                        \
-                float g = zz * a[j] + b[j] > 0.0f ? LOAD(gr[j]) : 0.0f;                        \
-                f1[j] += g;                                                                    \
-                f2[j] += g * ((zz - mu[j]) * is[j]);                                           \
-            }                                                                                  \
-        }                                                                                      \
-        for (int64_t j = 0; j < c; j++) { J->s1[j] += f1[j]; J->s2[j] += f2[j]; }              \
-    }                                                                                          \
-    free(f1); free(f2);                                                                        \
+    const T *z = (const T *)J->z, *gy = (const T *)J->gy;                                      \
+    BLOCKED_SUMS(J, float zz = LOAD(z[r * c + j]);                                             \
+                    float g = zz * a[j] + b[j] > 0.0f ? LOAD(gy[r * c + j]) : 0.0f;,           \
+                 g, g * ((zz - mu[j]) * is[j]));                                               \
     return NULL;                                                                               \
 }                                                                                              \
 static void *bn_grad_apply_##SUF(void *arg) { /* dz = scale (g - mean g - xhat mean(g xhat)) */ \
@@ -444,23 +454,15 @@ BN_PASSES(bf16, uint16_t, bf16_load, bf16_store_rne)
 /* run fn over row ranges of m on up to `threads` threads; job template t, per-thread sums into
    s (threads x 2 x c) */
 static int64_t bn_parallel(void *(*fn)(void *), bn_job t, int64_t m, int64_t threads, double *s) {
-    if (threads < 1) threads = 1;
-    if (threads > BN_MAX_THREADS) threads = BN_MAX_THREADS;
-    if (threads > m / 1024 + 1) threads = m / 1024 + 1;      /* small inputs: one thread */
-    bn_job jobs[BN_MAX_THREADS];
-    pthread_t tid[BN_MAX_THREADS];
-    for (int64_t k = 0; k < threads; k++) {
+    int64_t n = thread_count(threads, m, 1024);
+    bn_job jobs[MAX_THREADS];
+    for (int64_t k = 0; k < n; k++) {
         jobs[k] = t;
-        jobs[k].lo = m * k / threads; jobs[k].hi = m * (k + 1) / threads;
+        jobs[k].lo = m * k / n; jobs[k].hi = m * (k + 1) / n;
         jobs[k].s1 = s ? s + 2 * k * t.c : NULL; jobs[k].s2 = s ? s + (2 * k + 1) * t.c : NULL;
     }
-    int64_t started = 0;
-    for (int64_t k = 1; k < threads; k++)
-        if (pthread_create(&tid[k], NULL, fn, &jobs[k]) == 0) started = k; else break;
-    fn(&jobs[0]);
-    for (int64_t k = 1; k <= started; k++) pthread_join(tid[k], NULL);
-    for (int64_t k = started + 1; k < threads; k++) fn(&jobs[k]);
-    return threads;
+    run_jobs(fn, jobs, sizeof(bn_job), n);
+    return n;
 }
 
 /* forward: z (m, c) -> y (m, c); mean, var (biased) (c) double, with a, b (c) float for the
@@ -469,7 +471,7 @@ void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, cons
                          const float *beta, double eps, int64_t threads, void *y, double *mean,
                          double *var, float *a, float *b) {
     float *shift = (float *)malloc(sizeof(float) * c);
-    double *s = (double *)malloc(sizeof(double) * 2 * c * BN_MAX_THREADS);
+    double *s = (double *)malloc(sizeof(double) * 2 * c * MAX_THREADS);
     for (int64_t j = 0; j < c; j++) shift[j] = bf16 ? bf16_load(((const uint16_t *)z)[j]) : ((const float *)z)[j];
     bn_job t = {z, NULL, y, 0, 0, c, shift, a, b, NULL, NULL, NULL, NULL, NULL, NULL};
     int64_t used = bn_parallel(bf16 ? bn_stats_bf16 : bn_stats_f32, t, m, threads, s);
@@ -494,7 +496,7 @@ void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, cons
 void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, int64_t bf16,
                           const float *gamma, const float *mean, const float *invstd, const float *a,
                           const float *b, int64_t threads, void *dz, double *dgamma, double *dbeta) {
-    double *s = (double *)malloc(sizeof(double) * 2 * c * BN_MAX_THREADS);
+    double *s = (double *)malloc(sizeof(double) * 2 * c * MAX_THREADS);
     double *sums = (double *)malloc(sizeof(double) * 2 * c);
     float *scale = (float *)malloc(sizeof(float) * c);
     bn_job t = {z, gy, dz, 0, 0, c, NULL, a, b, mean, invstd, scale, sums, NULL, NULL};
@@ -567,26 +569,18 @@ GROUPED_AFFINE(f32, float, f32_load, f32_store)
 GROUPED_AFFINE(bf16, uint16_t, bf16_load, bf16_store_rne)
 
 static int64_t ga_parallel(void *(*fn)(void *), ga_job t, int64_t m, int64_t threads, float *scratch) {
-    if (threads < 1) threads = 1;
-    if (threads > 16) threads = 16;
-    if (threads > m / 64 + 1) threads = m / 64 + 1;
-    ga_job jobs[16];
-    pthread_t tid[16];
-    for (int64_t n = 0; n < threads; n++) {
-        jobs[n] = t;
-        jobs[n].lo = m * n / threads; jobs[n].hi = m * (n + 1) / threads;
-        if (scratch) {                     /* thread n: dp (np * c), then dr (3 * c) */
-            jobs[n].dp = scratch + n * (t.np + 3) * t.c;
-            jobs[n].dr = jobs[n].dp + t.np * t.c;
+    int64_t n = thread_count(threads, m, 64);
+    ga_job jobs[MAX_THREADS];
+    for (int64_t k = 0; k < n; k++) {
+        jobs[k] = t;
+        jobs[k].lo = m * k / n; jobs[k].hi = m * (k + 1) / n;
+        if (scratch) {                     /* thread k: dp (np * c), then dr (3 * c) */
+            jobs[k].dp = scratch + k * (t.np + 3) * t.c;
+            jobs[k].dr = jobs[k].dp + t.np * t.c;
         }
     }
-    int64_t started = 0;
-    for (int64_t n = 1; n < threads; n++)
-        if (pthread_create(&tid[n], NULL, fn, &jobs[n]) == 0) started = n; else break;
-    fn(&jobs[0]);
-    for (int64_t n = 1; n <= started; n++) pthread_join(tid[n], NULL);
-    for (int64_t n = started + 1; n < threads; n++) fn(&jobs[n]);
-    return threads;
+    run_jobs(fn, jobs, sizeof(ga_job), n);
+    return n;
 }
 
 void tfn_grouped_affine(const float *p, const float *r, const float *pos, const float *centres,
@@ -600,7 +594,7 @@ void tfn_grouped_affine(const float *p, const float *r, const float *pos, const 
 void tfn_grouped_affine_backward(const void *dz, const float *pos, const float *centres,
                                  const int64_t *nbr, const int64_t *rows, int64_t m, int64_t k, int64_t c,
                                  int64_t np, int64_t bf16, int64_t threads, float *dp, float *dr) {
-    int64_t cap = threads < 1 ? 1 : threads > 16 ? 16 : threads;
+    int64_t cap = thread_count(threads, m, 64);
     float *scratch = (float *)malloc(sizeof(float) * cap * (np + 3) * c);
     ga_job t = {NULL, NULL, pos, centres, nbr, rows, dz, NULL, 0, 0, k, c, np, NULL, NULL};
     int64_t used = ga_parallel(bf16 ? ga_bwd_bf16 : ga_bwd_f32, t, m, threads, scratch);
@@ -713,22 +707,13 @@ int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr
                               int64_t c1, int64_t c2, int64_t c3, int64_t threads, uint16_t *out) {
 #ifdef PN_FUSED
     if (k < 1 || c1 % 16 || c2 % 64 || c3 % 64) return 0;
-    if (threads < 1) threads = 1;
-    if (threads > 16) threads = 16;
-    if (threads > s) threads = s > 0 ? s : 1;
-    pn_job jobs[16];
-    pthread_t tid[16];
-    for (int64_t t = 0; t < threads; t++) {
-        pn_job j = {rows, nbr, s * t / threads, s * (t + 1) / threads, k, pos, centres, p1, r1,
-                    w2, w3, b2, b3, c1, c2, c3, out};
+    int64_t n = thread_count(threads, s, 1);
+    pn_job jobs[MAX_THREADS];
+    for (int64_t t = 0; t < n; t++) {
+        pn_job j = {rows, nbr, s * t / n, s * (t + 1) / n, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out};
         jobs[t] = j;
     }
-    int64_t started = 0;
-    for (int64_t t = 1; t < threads; t++)
-        if (pthread_create(&tid[t], NULL, pn_run, &jobs[t]) == 0) started = t; else break;
-    pn_run(&jobs[0]);
-    for (int64_t t = 1; t <= started; t++) pthread_join(tid[t], NULL);
-    for (int64_t t = started + 1; t < threads; t++) pn_run(&jobs[t]);   /* a thread that failed to start */
+    run_jobs(pn_run, jobs, sizeof(pn_job), n);
     return 1;
 #else
     (void)rows; (void)s; (void)nbr; (void)k; (void)pos; (void)centres; (void)p1; (void)r1; (void)w2;
@@ -789,21 +774,13 @@ int64_t tfn_linear_max_bf16(const uint16_t *x, int64_t m, int64_t k, int64_t cin
                             int64_t cout, int64_t threads, uint16_t *y, uint8_t *arg) {
 #ifdef PN_FUSED
     if (cout % 64 || cin % 2 || k < 1 || k > 255) return 0;
-    if (threads < 1) threads = 1;
-    if (threads > 16) threads = 16;
-    if (threads > m) threads = m > 0 ? m : 1;
-    lm_job jobs[16];
-    pthread_t tid[16];
-    for (int64_t t = 0; t < threads; t++) {
-        lm_job j = {x, w, m * t / threads, m * (t + 1) / threads, k, cin, cout, y, arg};
+    int64_t n = thread_count(threads, m, 1);
+    lm_job jobs[MAX_THREADS];
+    for (int64_t t = 0; t < n; t++) {
+        lm_job j = {x, w, m * t / n, m * (t + 1) / n, k, cin, cout, y, arg};
         jobs[t] = j;
     }
-    int64_t started = 0;
-    for (int64_t t = 1; t < threads; t++)
-        if (pthread_create(&tid[t], NULL, lm_run, &jobs[t]) == 0) started = t; else break;
-    lm_run(&jobs[0]);
-    for (int64_t t = 1; t <= started; t++) pthread_join(tid[t], NULL);
-    for (int64_t t = started + 1; t < threads; t++) lm_run(&jobs[t]);
+    run_jobs(lm_run, jobs, sizeof(lm_job), n);
     return 1;
 #else
     (void)x; (void)m; (void)k; (void)cin; (void)w; (void)cout; (void)threads; (void)y; (void)arg;
