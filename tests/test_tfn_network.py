@@ -329,7 +329,7 @@ def _set_compute_dtype(net, dtype):
             m.compute_dtype = dtype
 
 
-@pytest.mark.parametrize("module", ["sa1_module", "sa2_module"])
+@pytest.mark.parametrize("module", ["sa1_module", "sa2_module", "sa3_module"])
 def test_fused_pointnet_inference_matches_float32(module):
     """The native eval pass of a PointNet layer (bf16 layers 2-3, one neighbourhood at a time) is
     as close to the float32 network as the PyTorch bf16 path is: bf16 keeps 8 significant bits, so
@@ -358,10 +358,13 @@ def test_fused_pointnet_inference_matches_float32(module):
             try:
                 pos0, x0 = pos.nan_to_num(), x.nan_to_num()
                 x1, pos1 = net.sa1_module(x0, pos0, plan["idx1"], plan["nbr1"], v1)
+                x2, pos2 = net.sa2_module(x1, pos1, plan["idx2"], plan["nbr2"], v2)
                 if module == "sa1_module":
                     out, valid = x1, v1
-                else:
-                    out, valid = net.sa2_module(x1, pos1, plan["idx2"], plan["nbr2"], v2)[0], v2
+                elif module == "sa2_module":
+                    out, valid = x2, v2
+                else:                                   # the global layer: one row per cloud
+                    out, valid = net.sa3_module(x2, pos2, v2)[:, 0], torch.ones(2, dtype=torch.bool)
             finally:
                 modules.USE_NATIVE_FUSED_INFERENCE = True
             results[name] = out.float()
@@ -375,7 +378,8 @@ def test_fused_pointnet_inference_matches_float32(module):
 
 
 def test_fused_pointnet_inference_is_independent_of_threads():
-    """Every centre is computed alone: 1, 2 or 3 threads give bit-identical outputs."""
+    """Every centre is computed alone: 1, 2 or 3 threads (split over centres, or over output
+    columns for a single centre) give bit-identical outputs."""
     from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
@@ -391,6 +395,10 @@ def test_fused_pointnet_inference_is_independent_of_threads():
     if outs[0] is None:
         pytest.skip("this CPU/compiler has no AVX512-BF16: the PyTorch path is used")
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    # one centre: the threads split its output columns instead (the global layer's case)
+    for t in (2, 3):
+        one = native.pointnet_max_bf16(torch.tensor([5]), *args[1:], threads=t)
+        assert torch.equal(one[0], outs[0][5])
     # against a float32 evaluation of the same function (inputs of layers 2-3 rounded to bf16 as
     # the kernel does): 1% of the scale for the bf16 rounding of the hidden layer and output
     h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5]).bfloat16().float()

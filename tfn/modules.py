@@ -205,6 +205,7 @@ class MLP(nn.Module):
         # statistics and optimiser state stay float32 (set by tfn.policies via set_compute_dtype)
         self.compute_dtype = torch.float32
         self._eval_cache = None
+        self._fused_cache = None          # see _fused_eval_weights
 
     def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
         """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
@@ -283,6 +284,39 @@ class MLP(nn.Module):
         return f"MLP({', '.join(str(c) for c in self.channels)})"
 
 
+def _fused_eval_weights(mlp: "MLP"):
+    """Eval weights of a 3-layer MLP for tfn.native.pointnet_max_bf16: (W1x, b1, R, W2, b2, W3,
+    b3) with BatchNorm folded, float32 except W2, W3 bf16 in VNNI pairs; R = the first layer's
+    columns for the 3 relative coordinates. Cached with the folded layers (MLP._layers)."""
+    layers = mlp._layers(False, True, torch.float32)
+    if mlp._fused_cache is not None and mlp._fused_cache[0] is layers:
+        return mlp._fused_cache[1]
+    (w1, b1, _), (w2, b2, _), (w3, b3, _) = layers
+    c = w1.shape[1] - 3
+    packed = (w1[:, :c].contiguous(), torch.zeros(w1.shape[0]) if b1 is None else b1.contiguous(),
+              w1[:, c:].t().contiguous(), native.vnni_pairs(w2),
+              torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), native.vnni_pairs(w3), b3.contiguous())
+    mlp._fused_cache = (layers, packed)
+    return packed
+
+
+def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
+    """max over neighbours j of mlp([x_j, pos_j - c_i]) for the centres `rows`, in eval, in one
+    native pass per neighbourhood (tfn.native.pointnet_max_bf16): x (B, N, C) or None, pos (B, N, 3),
+    centres (M, 3) flat, nbr (M, K) flat indices into B * N points, rows (R,) -> (R, C_out) bf16;
+    None where it does not apply (float32 compute, not three layers, sizes, no kernel)."""
+    c1, c2, c3 = mlp.channels[1:] if len(mlp.channels) == 4 else (0, 0, 0)
+    if (not USE_NATIVE_FUSED_INFERENCE or mlp.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
+            or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or native.library() is None):
+        return None
+    w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp)
+    b, n = pos.shape[:2]
+    p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
+    return native.pointnet_max_bf16(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(),
+                                    centres.float().contiguous(), p1.contiguous(), r1, w2, b2, w3, b3,
+                                    torch.get_num_threads())
+
+
 class PointNetConv(nn.Module):
     """PointNet layer: per centre i, max over neighbours j of local_nn([x_j, pos_j - pos_i]).
 
@@ -293,7 +327,6 @@ class PointNetConv(nn.Module):
     def __init__(self, local_nn: MLP):
         super().__init__()
         self.local_nn = local_nn
-        self._packed = None
 
     # with at least this many input features, the first Linear is applied to the points before
     # grouping: W [x_j, rel] + b = (W_x x_j)[gathered] + W_rel rel + b, the same function with the
@@ -375,49 +408,20 @@ class PointNetConv(nn.Module):
             return batched_gather(feats, nbr) + nn.functional.linear(rel, w_rel, b)
         return rel if feats is None else torch.cat([batched_gather(feats, nbr), rel], -1)
 
-    def _fused_packed(self):
-        """Eval weights for tfn.native.pointnet_max_bf16: (W1x, b1, R, W2, b2, W3, b3) with
-        BatchNorm folded, float32 but W2, W3 bf16 in VNNI pairs (cached with the folded layers)."""
-        layers = self.local_nn._layers(False, True, torch.float32)
-        if self._packed is not None and self._packed[0] is layers:
-            return self._packed[1]
-        (w1, b1, _), (w2, b2, _), (w3, b3, _) = layers
-        c = w1.shape[1] - 3
-
-        def vnni(w):                   # (cout, cin) -> (cin / 2, cout, 2): pairs of inputs per output
-            return w.to(torch.bfloat16).t().reshape(w.shape[1] // 2, 2, w.shape[0]).permute(0, 2, 1).contiguous()
-
-        zeros = torch.zeros(w1.shape[0])
-        packed = (w1[:, :c].contiguous(), zeros if b1 is None else b1.contiguous(), w1[:, c:].t().contiguous(),
-                  vnni(w2), torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), vnni(w3), b3.contiguous())
-        self._packed = (layers, packed)
-        return packed
-
     def _fused_inference(self, x, pos, centres, nbr, centre_valid):
-        """The eval forward in one native pass per neighbourhood (tfn.native.pointnet_max_bf16),
-        or None where it does not apply (float32 compute, not three layers, sizes, no kernel)."""
-        nn_ = self.local_nn
-        c1, c2, c3 = nn_.channels[1:] if len(nn_.channels) == 4 else (0, 0, 0)
-        if (not USE_NATIVE_FUSED_INFERENCE or nn_.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
-                or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or native.library() is None):
-            return None
-        w1x, b1, r1, w2, b2, w3, b3 = self._fused_packed()
+        """The eval forward in one native pass per neighbourhood, or None (see fused_pointnet_eval)."""
         b, s, k = nbr.shape
         n = pos.shape[1]
-        flat_pos = pos.reshape(b * n, 3).float().contiguous()
-        p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
-        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k).contiguous()
-        valid = centre_valid.reshape(-1)
-        rows = valid.nonzero().squeeze(1)
-        got = native.pointnet_max_bf16(rows, flat_nbr, flat_pos, centres.reshape(b * s, 3).float().contiguous(),
-                                       p1.contiguous(), r1, w2, b2, w3, b3, torch.get_num_threads())
+        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k)
+        rows = centre_valid.reshape(-1).nonzero().squeeze(1)
+        got = fused_pointnet_eval(self.local_nn, x, pos, centres.reshape(b * s, 3), flat_nbr, rows)
         if got is None:
             return None
         if len(rows) == b * s:
-            return got.reshape(b, s, c3)
-        out = got.new_zeros(b * s, c3)
+            return got.reshape(b, s, -1)
+        out = got.new_zeros(b * s, got.shape[-1])
         out[rows] = got
-        return out.reshape(b, s, c3)
+        return out.reshape(b, s, -1)
 
     def _blocked_inference(self, feats, pos, centres, nbr, centre_valid, split, bias):
         b, s, k = nbr.shape
@@ -468,6 +472,15 @@ class GlobalSAModule(nn.Module):
         self.nn = mlp
 
     def forward(self, x, pos, valid):
+        if not self.nn.training and not torch.is_grad_enabled():
+            # the whole cloud as one neighbourhood of a centre at the origin (rel = pos); padding
+            # rows repeat the cloud's first point, which leaves the max unchanged
+            b, n = valid.shape
+            counts = valid.sum(1)
+            nbr = torch.minimum(torch.arange(n)[None], counts[:, None] - 1) + (torch.arange(b) * n)[:, None]
+            got = fused_pointnet_eval(self.nn, x, pos, pos.new_zeros(b, 3), nbr, torch.arange(b))
+            if got is not None:
+                return got[:, None]
         h = self.nn(torch.cat([x, pos.to(x.dtype)], -1), valid)
         h = h.masked_fill(~valid[..., None], float("-inf"))
         return h.max(dim=1, keepdim=True).values

@@ -623,6 +623,7 @@ typedef struct {
     const uint16_t *w2, *w3; const float *b2, *b3;   /* w: [cin / 2][cout][2] (VNNI pairs) */
     int64_t c1, c2, c3;
     uint16_t *out;
+    int64_t q_lo, q_hi;                        /* the layer-3 output columns of this job */
 } pn_job;
 
 static inline __m512bh pn_bh(__m512i v) { return (__m512bh)v; }
@@ -678,7 +679,7 @@ static void *pn_run(void *arg) {
                         _mm256_storeu_si256((__m256i *)(h2 + (r0 + r) * c2 + q0 + 16 * q),
                                             (__m256i)_mm512_cvtneps_pbh(_mm512_max_ps(acc[r][q], _mm512_setzero_ps())));
             }
-        for (int64_t q0 = 0; q0 < c3; q0 += 64) {           /* layer 3, max over the rows, + b3 */
+        for (int64_t q0 = J->q_lo; q0 < J->q_hi; q0 += 64) {  /* layer 3, max over the rows, + b3 */
             __m512 best[4];
             for (int q = 0; q < 4; q++) best[q] = _mm512_set1_ps(-INFINITY);
             for (int64_t r0 = 0; r0 < kp; r0 += 4) {
@@ -707,10 +708,16 @@ int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr
                               int64_t c1, int64_t c2, int64_t c3, int64_t threads, uint16_t *out) {
 #ifdef PN_FUSED
     if (k < 1 || c1 % 16 || c2 % 64 || c3 % 64) return 0;
-    int64_t n = thread_count(threads, s, 1);
+    /* centres over the threads; with fewer centres than threads (a global layer: one per cloud)
+       the layer-3 columns instead, each thread recomputing layers 1-2 */
+    int64_t blocks = c3 / 64, by_columns = s < threads && blocks > 1;
+    int64_t n = by_columns ? thread_count(threads, blocks, 1) : thread_count(threads, s, 1);
+    if (by_columns && n > blocks) n = blocks;
     pn_job jobs[MAX_THREADS];
     for (int64_t t = 0; t < n; t++) {
-        pn_job j = {rows, nbr, s * t / n, s * (t + 1) / n, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out};
+        pn_job j = {rows, nbr, 0, s, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out, 0, c3};
+        if (by_columns) { j.q_lo = 64 * (blocks * t / n); j.q_hi = 64 * (blocks * (t + 1) / n); }
+        else { j.lo = s * t / n; j.hi = s * (t + 1) / n; }
         jobs[t] = j;
     }
     run_jobs(pn_run, jobs, sizeof(pn_job), n);
