@@ -209,8 +209,8 @@ class MLP(nn.Module):
 
     def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
         """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
-        `dtype` (default: the compute dtype). Eval: BatchNorm (running statistics) is folded into the Linear before it,
-        the same affine map. Under no_grad in eval the result is cached until a parameter or
+        `dtype` (default: the compute dtype). Eval: BatchNorm (running statistics) is folded into
+        the Linear before it, the same affine map. Under no_grad in eval the result is cached until a parameter or
         statistic changes (tensor versions: an optimiser step or load_state_dict bumps them)."""
         fold = not self.training
         cacheable = fold and not torch.is_grad_enabled()

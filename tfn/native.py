@@ -204,8 +204,9 @@ def grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads: int):
     _check_grouped(pos, centres, nbr, rows, p.shape[0])
     p, rt = p.detach().float().contiguous(), r.detach().float().t().contiguous()
     z = torch.empty((m, k, c), dtype=dtype)
-    library().tfn_grouped_affine(p.data_ptr(), rt.data_ptr(), pos.data_ptr(), centres.data_ptr(), nbr.data_ptr(),
-                                 rows.data_ptr(), m, k, c, _dtype_flag(z.view(m * k, c)), int(threads), z.data_ptr())
+    library().tfn_grouped_affine(p.data_ptr(), rt.data_ptr(), pos.data_ptr(), centres.data_ptr(),
+                                 nbr.data_ptr(), rows.data_ptr(), m, k, c, _dtype_flag(z.view(m * k, c)),
+                                 int(threads), z.data_ptr())
     return z
 
 
