@@ -342,11 +342,13 @@ class PointNetConv(nn.Module):
     def forward(self, x, pos, centres, nbr, centre_valid):
         nn_ = self.local_nn
         dt = nn_.compute_dtype
-        if not nn_.training and not torch.is_grad_enabled():
+        inference = not nn_.training and not torch.is_grad_enabled()
+        if inference:
             out = self._fused_inference(x, pos, centres, nbr, centre_valid)
             if out is not None:
                 return out
-        if USE_NATIVE_GROUPED_FIRST_LAYER and pos.device.type == "cpu" and native.library() is not None:
+        elif USE_NATIVE_GROUPED_FIRST_LAYER and pos.device.type == "cpu" and native.library() is not None:
+            # (inference without the fused kernel keeps the cache-sized blocks below)
             return self._native_grouped(x, pos, centres, nbr, centre_valid)
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
         if split:
@@ -357,7 +359,7 @@ class PointNetConv(nn.Module):
         # max_k(W h_k + b) = max_k(W h_k) + b (exactly: rounding is monotonic), so the last bias is
         # added to the S maxima instead of the S * K rows
         bias = nn_.lins[-1].bias.to(dt)
-        if not nn_.training and not torch.is_grad_enabled():
+        if inference:
             return self._blocked_inference(feats, pos, centres, nbr, centre_valid, split, bias)
         grouped = self._group(feats, pos, centres, nbr, split)
         w_last = nn_.lins[-1].weight.to(dt)

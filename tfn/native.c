@@ -334,6 +334,26 @@ static int64_t thread_count(int64_t threads, int64_t work, int64_t grain) {
     return n < most ? n : most;
 }
 
+/* A job whose rows are split over threads starts with these members (set by run_rows). */
+typedef struct { int64_t lo, hi, part; } job_rows;
+
+/* copies of the job template `tmpl` (a struct of `size` bytes starting with job_rows) for rows
+   [0, m) split over thread_count(threads, m, grain) threads, part = the thread's index; run fn
+   on them; returns the thread count */
+static int64_t run_rows(void *(*fn)(void *), const void *tmpl, size_t size, int64_t m, int64_t threads,
+                        int64_t grain) {
+    int64_t n = thread_count(threads, m, grain);
+    char *jobs = (char *)malloc(size * n);
+    for (int64_t k = 0; k < n; k++) {
+        memcpy(jobs + k * size, tmpl, size);
+        job_rows *r = (job_rows *)(jobs + k * size);
+        r->lo = m * k / n; r->hi = m * (k + 1) / n; r->part = k;
+    }
+    run_jobs(fn, jobs, size, n);
+    free(jobs);
+    return n;
+}
+
 /* ---- BatchNorm (training: batch statistics) + ReLU over z (m, c) row-major, fused: the forward
    reads z twice (statistics, then y = max(0, z a + b) with a = gamma * invstd, b = beta - mean a),
    the backward twice (sums, then dz), instead of the five and eight passes over memory of separate
@@ -344,19 +364,21 @@ static int64_t thread_count(int64_t threads, int64_t work, int64_t grain) {
    for a given thread count). */
 #define BN_BLOCK 64
 typedef struct {
-    const void *z, *gy; void *out; int64_t lo, hi, c;
+    int64_t lo, hi, part;                  /* job_rows */
+    const void *z, *gy; void *out; int64_t c;
     const float *shift, *a, *b, *mean, *invstd, *scale; const double *sums;
-    double *s1, *s2;                       /* per-thread sums (c each) */
+    double *partial;                       /* per-thread sums: thread part at 2 c part (2 c each) */
 } bn_job;
 
-/* J->s1[j], J->s2[j] = the sums over rows lo..hi of E1 and E2, expressions of row r and channel j
+/* s1[j], s2[j] (this thread's, in J->partial) = the sums over rows lo..hi of E1 and E2, expressions of row r and channel j
    after the statements PREP (c: the channel count): float32 within blocks of BN_BLOCK rows, double
    across blocks; the inner loop runs over channels and vectorises */
 #define BLOCKED_SUMS(J, PREP, E1, E2)                                                           \
     do {                                                                                       \
         int64_t c = (J)->c;                                                                    \
+        double *s1 = (J)->partial + 2 * (J)->part * c, *s2 = s1 + c;                           \
         float *f1 = (float *)malloc(sizeof(float) * c), *f2 = (float *)malloc(sizeof(float) * c); \
-        for (int64_t j = 0; j < c; j++) { (J)->s1[j] = 0.0; (J)->s2[j] = 0.0; }                \
+        for (int64_t j = 0; j < c; j++) { s1[j] = 0.0; s2[j] = 0.0; }                          \
         for (int64_t r0 = (J)->lo; r0 < (J)->hi; r0 += BN_BLOCK) {                             \
             int64_t r1 = r0 + BN_BLOCK < (J)->hi ? r0 + BN_BLOCK : (J)->hi;                    \
             for (int64_t j = 0; j < c; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }                    \
@@ -366,7 +388,7 @@ typedef struct {
                     f1[j] += (E1);                                                             \
                     f2[j] += (E2);                                                             \
                 }                                                                              \
-            for (int64_t j = 0; j < c; j++) { (J)->s1[j] += f1[j]; (J)->s2[j] += f2[j]; }      \
+            for (int64_t j = 0; j < c; j++) { s1[j] += f1[j]; s2[j] += f2[j]; }                \
         }                                                                                      \
         free(f1); free(f2);                                                                    \
     } while (0)
@@ -424,20 +446,6 @@ static void *bn_grad_apply_##SUF(void *arg) { /* dz = scale (g - mean g - xhat m
 BN_PASSES(f32, float, f32_load, f32_store)
 BN_PASSES(bf16, uint16_t, bf16_load, bf16_store_rne)
 
-/* run fn over row ranges of m on up to `threads` threads; job template t, per-thread sums into
-   s (threads x 2 x c) */
-static int64_t bn_parallel(void *(*fn)(void *), bn_job t, int64_t m, int64_t threads, double *s) {
-    int64_t n = thread_count(threads, m, 1024);
-    bn_job jobs[MAX_THREADS];
-    for (int64_t k = 0; k < n; k++) {
-        jobs[k] = t;
-        jobs[k].lo = m * k / n; jobs[k].hi = m * (k + 1) / n;
-        jobs[k].s1 = s ? s + 2 * k * t.c : NULL; jobs[k].s2 = s ? s + (2 * k + 1) * t.c : NULL;
-    }
-    run_jobs(fn, jobs, sizeof(bn_job), n);
-    return n;
-}
-
 /* forward: z (m, c) -> y (m, c); mean, var (biased) (c) double, with a, b (c) float for the
    backward. gamma, beta float32. */
 void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, const float *gamma,
@@ -446,8 +454,8 @@ void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, cons
     float *shift = (float *)malloc(sizeof(float) * c);
     double *s = (double *)malloc(sizeof(double) * 2 * c * MAX_THREADS);
     for (int64_t j = 0; j < c; j++) shift[j] = bf16 ? bf16_load(((const uint16_t *)z)[j]) : ((const float *)z)[j];
-    bn_job t = {z, NULL, y, 0, 0, c, shift, a, b, NULL, NULL, NULL, NULL, NULL, NULL};
-    int64_t used = bn_parallel(bf16 ? bn_stats_bf16 : bn_stats_f32, t, m, threads, s);
+    bn_job t = {0, 0, 0, z, NULL, y, c, shift, a, b, NULL, NULL, NULL, NULL, s};
+    int64_t used = run_rows(bf16 ? bn_stats_bf16 : bn_stats_f32, &t, sizeof t, m, threads, 1024);
     for (int64_t j = 0; j < c; j++) {
         double s1 = 0.0, s2 = 0.0;
         for (int64_t k = 0; k < used; k++) { s1 += s[2 * k * c + j]; s2 += s[(2 * k + 1) * c + j]; }
@@ -460,7 +468,7 @@ void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, cons
         a[j] = (float)(gamma[j] * is);
         b[j] = (float)(beta[j] - mean[j] * gamma[j] * is);
     }
-    bn_parallel(bf16 ? bn_apply_bf16 : bn_apply_f32, t, m, threads, NULL);
+    run_rows(bf16 ? bn_apply_bf16 : bn_apply_f32, &t, sizeof t, m, threads, 1024);
     free(shift); free(s);
 }
 
@@ -472,8 +480,8 @@ void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, i
     double *s = (double *)malloc(sizeof(double) * 2 * c * MAX_THREADS);
     double *sums = (double *)malloc(sizeof(double) * 2 * c);
     float *scale = (float *)malloc(sizeof(float) * c);
-    bn_job t = {z, gy, dz, 0, 0, c, NULL, a, b, mean, invstd, scale, sums, NULL, NULL};
-    int64_t used = bn_parallel(bf16 ? bn_grad_sums_bf16 : bn_grad_sums_f32, t, m, threads, s);
+    bn_job t = {0, 0, 0, z, gy, dz, c, NULL, a, b, mean, invstd, scale, sums, s};
+    int64_t used = run_rows(bf16 ? bn_grad_sums_bf16 : bn_grad_sums_f32, &t, sizeof t, m, threads, 1024);
     for (int64_t j = 0; j < c; j++) {
         double s1 = 0.0, s2 = 0.0;
         for (int64_t k = 0; k < used; k++) { s1 += s[2 * k * c + j]; s2 += s[(2 * k + 1) * c + j]; }
@@ -481,7 +489,7 @@ void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, i
         sums[j] = s1 / (double)m; sums[c + j] = s2 / (double)m;
         scale[j] = gamma[j] * invstd[j];
     }
-    bn_parallel(bf16 ? bn_grad_apply_bf16 : bn_grad_apply_f32, t, m, threads, NULL);
+    run_rows(bf16 ? bn_grad_apply_bf16 : bn_grad_apply_f32, &t, sizeof t, m, threads, 1024);
     free(s); free(sums); free(scale);
 }
 
@@ -492,8 +500,10 @@ void tfn_bn_relu_backward(const void *gy, const void *z, int64_t m, int64_t c, i
    (float32; per-thread sums combined in thread order: deterministic for a thread count). One
    pass that writes z, instead of gathering, concatenating and a K = 3..6 matmul. */
 typedef struct {
+    int64_t lo, hi, part;                  /* job_rows */
     const float *p, *r, *pos, *centres; const int64_t *nbr, *rows; const void *dz; void *z;
-    int64_t lo, hi, k, c, np; float *dp, *dr;
+    int64_t k, c, np;
+    float *scratch;                        /* backward: thread part's dp (np * c) and dr (3 * c) */
 } ga_job;
 
 #define GROUPED_AFFINE(SUF, T, LOAD, STORE)                                                     \
@@ -518,16 +528,16 @@ static void *ga_fwd_##SUF(void *arg) {                                          
 static void *ga_bwd_##SUF(void *arg) {                                                         \
     ga_job *J = (ga_job *)arg;                                                                 \
     int64_t k = J->k, c = J->c;                                                                \
-    float *d0 = J->dr, *d1 = J->dr + c, *d2 = J->dr + 2 * c;                                   \
-    memset(J->dp, 0, sizeof(float) * J->np * c);                                               \
-    memset(J->dr, 0, sizeof(float) * 3 * c);                                                   \
+    float *dp = J->scratch + J->part * (J->np + 3) * c, *dr = dp + J->np * c;                  \
+    float *d0 = dr, *d1 = dr + c, *d2 = dr + 2 * c;                                            \
+    memset(dp, 0, sizeof(float) * (J->np + 3) * c);                                            \
     for (int64_t t = J->lo; t < J->hi; t++) {                                                  \
         int64_t i = J->rows[t];                                                                \
         const float *ci = J->centres + 3 * i;                                                  \
         for (int64_t q = 0; q < k; q++) {                                                      \
             int64_t j = J->nbr[i * k + q];                                                     \
             float rx = J->pos[3 * j] - ci[0], ry = J->pos[3 * j + 1] - ci[1], rz = J->pos[3 * j + 2] - ci[2]; \
-            float *dpj = J->dp + j * c;                                                        \
+            float *dpj = dp + j * c;                                                           \
             const T *g = (const T *)J->dz + (t * k + q) * c;                                   \
             for (int64_t a = 0; a < c; a++) {                                                  \
                 float v = LOAD(g[a]);                                                          \
@@ -541,26 +551,11 @@ static void *ga_bwd_##SUF(void *arg) {                                          
 GROUPED_AFFINE(f32, float, f32_load, f32_store)
 GROUPED_AFFINE(bf16, uint16_t, bf16_load, bf16_store_rne)
 
-static int64_t ga_parallel(void *(*fn)(void *), ga_job t, int64_t m, int64_t threads, float *scratch) {
-    int64_t n = thread_count(threads, m, 64);
-    ga_job jobs[MAX_THREADS];
-    for (int64_t k = 0; k < n; k++) {
-        jobs[k] = t;
-        jobs[k].lo = m * k / n; jobs[k].hi = m * (k + 1) / n;
-        if (scratch) {                     /* thread k: dp (np * c), then dr (3 * c) */
-            jobs[k].dp = scratch + k * (t.np + 3) * t.c;
-            jobs[k].dr = jobs[k].dp + t.np * t.c;
-        }
-    }
-    run_jobs(fn, jobs, sizeof(ga_job), n);
-    return n;
-}
-
 void tfn_grouped_affine(const float *p, const float *r, const float *pos, const float *centres,
                         const int64_t *nbr, const int64_t *rows, int64_t m, int64_t k, int64_t c,
                         int64_t bf16, int64_t threads, void *z) {
-    ga_job t = {p, r, pos, centres, nbr, rows, NULL, z, 0, 0, k, c, 0, NULL, NULL};
-    ga_parallel(bf16 ? ga_fwd_bf16 : ga_fwd_f32, t, m, threads, NULL);
+    ga_job t = {0, 0, 0, p, r, pos, centres, nbr, rows, NULL, z, k, c, 0, NULL};
+    run_rows(bf16 ? ga_fwd_bf16 : ga_fwd_f32, &t, sizeof t, m, threads, 64);
 }
 
 /* dp (np, c) and dr (3, c) float32 are written (not accumulated into) */
@@ -569,8 +564,8 @@ void tfn_grouped_affine_backward(const void *dz, const float *pos, const float *
                                  int64_t np, int64_t bf16, int64_t threads, float *dp, float *dr) {
     int64_t cap = thread_count(threads, m, 64);
     float *scratch = (float *)malloc(sizeof(float) * cap * (np + 3) * c);
-    ga_job t = {NULL, NULL, pos, centres, nbr, rows, dz, NULL, 0, 0, k, c, np, NULL, NULL};
-    int64_t used = ga_parallel(bf16 ? ga_bwd_bf16 : ga_bwd_f32, t, m, threads, scratch);
+    ga_job t = {0, 0, 0, NULL, NULL, pos, centres, nbr, rows, dz, NULL, k, c, np, scratch};
+    int64_t used = run_rows(bf16 ? ga_bwd_bf16 : ga_bwd_f32, &t, sizeof t, m, threads, 64);
     for (int64_t e = 0; e < (np + 3) * c; e++) {
         float v = 0.0f;
         for (int64_t n = 0; n < used; n++) v += scratch[n * (np + 3) * c + e];

@@ -211,11 +211,12 @@ def grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads: int):
 
 
 def grouped_affine_backward(dz, pos, centres, nbr, rows, num_points: int, threads: int):
-    """The gradients of grouped_affine: dz (M, K, C) -> (dp (Np, C), dr (C, 3)) float32."""
+    """The gradients of grouped_affine: dz (M, K, C) -> (dp (Np, C), dr (C, 3)) float32. The
+    indices are those grouped_affine checked (a pass over them is not repeated here)."""
     import torch
 
     m, k, c = dz.shape
-    _check_grouped(pos, centres, nbr, rows, num_points)
+    _check_grouped(pos, centres, nbr, rows, num_points, check_indices=False)
     dz = dz.contiguous()
     dp, dr = torch.empty((num_points, c)), torch.empty((3, c))
     library().tfn_grouped_affine_backward(dz.data_ptr(), pos.data_ptr(), centres.data_ptr(), nbr.data_ptr(),
@@ -224,7 +225,7 @@ def grouped_affine_backward(dz, pos, centres, nbr, rows, num_points: int, thread
     return dp, dr.t()
 
 
-def _check_grouped(pos, centres, nbr, rows, num_points):
+def _check_grouped(pos, centres, nbr, rows, num_points, check_indices=True):
     import torch
 
     for t, dt in ((pos, torch.float32), (centres, torch.float32), (nbr, torch.int64), (rows, torch.int64)):
@@ -233,7 +234,7 @@ def _check_grouped(pos, centres, nbr, rows, num_points):
     if pos.shape != (num_points, 3) or centres.shape[1:] != (3,) or nbr.shape[0] != centres.shape[0]:
         raise ValueError(f"grouped_affine: shapes pos {tuple(pos.shape)}, centres {tuple(centres.shape)}, "
                          f"nbr {tuple(nbr.shape)} do not fit {num_points} points")
-    for t, bound, name in ((nbr, num_points, "nbr"), (rows, centres.shape[0], "rows")):   # the C reads them
+    for t, bound, name in ((nbr, num_points, "nbr"), (rows, centres.shape[0], "rows")) if check_indices else ():
         if t.numel() and (int(t.min()) < 0 or int(t.max()) >= bound):
             raise ValueError(f"grouped_affine: {name} indices outside [0, {bound})")
 
