@@ -38,7 +38,7 @@ class SimConfig:
     scorr_k: float = 0.001
     """Tensile-instability term strength as a fraction of the rest-lattice lambda scale (no unit)."""
     scorr_n: int = 4
-    """Exponent of the s_corr term (Macklin and Mueller 2013 use 4)."""
+    """Exponent of the s_corr term, 1 to 15 (Macklin and Mueller 2013 use 4)."""
     scorr_dq: float = 0.3
     """Reference distance of s_corr as a fraction of h (Macklin and Mueller: 0.1-0.3)."""
     xsph_viscosity: float = 0.01
@@ -82,6 +82,8 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):
                 raise ValueError(f"SimConfig.{name} must be a positive integer, got {value!r}")
+        if self.scorr_n > 15:
+            raise ValueError(f"SimConfig.scorr_n must be at most 15, got {self.scorr_n}")
         for name in ("relaxation", "scorr_k", "xsph_viscosity", "vorticity_epsilon", "cohesion",
                      "collision_distance_factor"):
             value = getattr(self, name)

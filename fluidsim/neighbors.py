@@ -7,35 +7,56 @@ extent, not the world's. Each build: count particles per cell (integer atomics, 
 prefix-sum serially, scatter particle indices serially (so the order inside a cell is the particle
 order), then list each particle's neighbours within h in a fixed cell order. Lists longer than
 `max_neighbors` set an overflow flag that the World turns into an error.
+
+Padding: each list is filled up to a multiple of `pad_width` entries with a sentinel particle (an
+index whose state the solver keeps far from everything, so every kernel term of it is exactly
+zero). On the CPU, LLVM's loop vectorizer turns the solver's neighbour loops into 8-wide vector
+code unrolled 4 times, a body that only runs for trip counts of 32 and more; lists of ~21 real
+neighbours would always take the scalar remainder. Padded to 32 they never do (2x per pass,
+measured). On GPUs the width is 1 (no padding): a thread per particle gains nothing from it.
 """
 
 import numpy as np
 import taichi as ti
 
+MAX_PAD_WIDTH = 32
+"""Largest list padding (the CPU's: 8 vector lanes x 4 unrolled, see the module docstring)."""
+
 
 @ti.data_oriented
 class NeighborGrid:
     def __init__(self, max_particles: int, max_neighbors: int, domain_lo, domain_hi, kernel_radius: float,
-                 cells_per_h: int = 2):
+                 cells_per_h: int = 2, sentinel: int = -1):
         self.reach = int(cells_per_h)
         self.cell_size = float(kernel_radius) / self.reach
         self.lo = np.asarray(domain_lo, np.float32)
         self.dims = np.maximum(1, np.ceil((np.asarray(domain_hi) - self.lo) / self.cell_size).astype(int))
         self.num_cells = int(np.prod(self.dims))
         self.max_neighbors = max_neighbors
+        # list capacity: max_neighbors rounded up so a padded list always fits
+        self.list_capacity = -(-max_neighbors // MAX_PAD_WIDTH) * MAX_PAD_WIDTH
+        self.sentinel = int(sentinel)
         self.cell_of = ti.field(ti.i32, shape=max_particles)
         self.cell_count = ti.field(ti.i32, shape=self.num_cells)
         self.cell_start = ti.field(ti.i32, shape=self.num_cells + 1)
         self.sorted_ids = ti.field(ti.i32, shape=max_particles)
         self.sorted_pos = ti.Vector.field(3, ti.f32, shape=max_particles)  # positions in cell order
-        self.count = ti.field(ti.i32, shape=max_particles)
-        self.ids = ti.field(ti.i32, shape=(max_particles, max_neighbors))
+        self.count = ti.field(ti.i32, shape=max_particles)     # list length, padding included
+        self.ids = ti.field(ti.i32, shape=(max_particles, self.list_capacity))
+        self.pad_width = ti.field(ti.i32, shape=())
+        self.pad_width[None] = 1
         self.overflow = ti.field(ti.i32, shape=())
         self.max_seen = ti.field(ti.i32, shape=())
         self.box_lo = ti.Vector.field(3, ti.i32, shape=())   # occupied cell box, this build
         self.box_hi = ti.Vector.field(3, ti.i32, shape=())
         self.grid_lo = ti.Vector(list(self.lo))
         self.grid_dims = ti.Vector([int(d) for d in self.dims])
+
+    def set_pad_width(self, width: int) -> None:
+        """Pad every list to a multiple of `width` (1: no padding) with the sentinel index."""
+        if width not in (1, 2, 4, 8, 16, 32) or (width > 1 and self.sentinel < 0):
+            raise ValueError(f"pad width must be a power of two <= {MAX_PAD_WIDTH} with a sentinel, got {width}")
+        self.pad_width[None] = width
 
     @ti.func
     def cell_coord(self, p):
@@ -56,9 +77,13 @@ class NeighborGrid:
     @ti.func
     def build_lists(self, pos: ti.template(), n, h):
         """The stages of `build`, for inlining into a solver kernel."""
+        # The short stages run serially: a parallel task costs ~50 us of thread-pool dispatch here,
+        # more than these loops take on one thread.
+        ti.loop_config(serialize=True)
         for _ in range(1):
             self.box_lo[None] = self.grid_dims
             self.box_hi[None] = -ti.Vector([1, 1, 1])
+        ti.loop_config(serialize=True)
         for i in range(n):
             c = self.cell_coord(pos[0, i])
             ti.atomic_min(self.box_lo[None], c)
@@ -66,8 +91,10 @@ class NeighborGrid:
         lo = self.box_lo[None]
         ext = self.box_hi[None] - lo + 1
         cells = ext[0] * ext[1] * ext[2]
+        ti.loop_config(serialize=True)
         for c in range(cells):
             self.cell_count[c] = 0
+        ti.loop_config(serialize=True)
         for i in range(n):
             cell = self.cell_index(self.cell_coord(pos[0, i]), lo, ext)
             self.cell_of[i] = cell
@@ -108,4 +135,9 @@ class NeighborGrid:
             if k > self.max_neighbors:
                 self.overflow[None] = 1
             ti.atomic_max(self.max_seen[None], k)
-            self.count[i] = ti.min(k, self.max_neighbors)
+            real = ti.min(k, self.max_neighbors)
+            pad = self.pad_width[None]
+            padded = (real + pad - 1) // pad * pad
+            for s in range(real, padded):
+                self.ids[i, s] = self.sentinel
+            self.count[i] = padded

@@ -15,9 +15,13 @@ import taichi as ti
 
 from .ball import FloatingBall
 from .config import SimConfig
-from .neighbors import NeighborGrid
+from .backend import initialized_arch
+from .neighbors import MAX_PAD_WIDTH, NeighborGrid
 from .sdf import BIG, ShapeTable, vec3
 from .shapes import KIND_MESH
+
+SCORR_N_BITS = 4
+"""s_corr exponents up to 2**SCORR_N_BITS - 1 (SimConfig checks it)."""
 
 
 @ti.data_oriented
@@ -26,24 +30,31 @@ class PBFSolver:
         n_max = cfg.max_particles
         self.shapes = ShapeTable(cfg.max_tools, cfg.mesh_voxels)
         self.ball = FloatingBall(n_max, self.shapes, cfg.domain_lo, cfg.domain_hi)
+        # Slot n_max is the sentinel that pads the neighbour lists: it sits far outside the world
+        # at rest, with lambda 0, so every kernel term it enters is exactly zero.
+        self.sentinel = n_max
         self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius,
-                                 cfg.cells_per_kernel_radius)
-        self.x = ti.Vector.field(3, ti.f32, shape=n_max)       # positions at substep start
+                                 cfg.cells_per_kernel_radius, sentinel=self.sentinel)
+        self.grid.set_pad_width(MAX_PAD_WIDTH if initialized_arch() == "cpu" else 1)
+        slots = n_max + 1
+        self.x = ti.Vector.field(3, ti.f32, shape=slots)       # positions at substep start
         # Particles are kept in grid-cell order for memory locality (`sort_particles`); order[slot]
         # is the particle's stable id, the index the World's API reports it under.
         self.order = ti.field(ti.i32, shape=n_max)
         self.order_scratch = ti.field(ti.i32, shape=n_max)
         # Predicted positions, two buffers (row 0 and 1) swapped between solver iterations by a
         # runtime index, so each stage compiles once.
-        self.pred = ti.Vector.field(3, ti.f32, shape=(2, n_max))
-        self.v = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.pred = ti.Vector.field(3, ti.f32, shape=(2, slots))
+        self.v = ti.Vector.field(3, ti.f32, shape=slots)
         self.v_new = ti.Vector.field(3, ti.f32, shape=n_max)
-        self.lam = ti.field(ti.f32, shape=n_max)
+        self.lam = ti.field(ti.f32, shape=slots)
         self.density = ti.field(ti.f32, shape=n_max)           # number density, last iteration
-        self.omega = ti.Vector.field(3, ti.f32, shape=n_max)
-        # Per-pair cache filled by compute_lambda: (grad W_ij, W_ij) at that iteration's positions.
-        # apply_correction reads it (same positions); the viscosity passes read the last one.
-        self.pair = ti.Vector.field(4, ti.f32, shape=(n_max, cfg.max_neighbors))
+        self.omega = ti.Vector.field(3, ti.f32, shape=slots)
+        self.omega_norm = ti.field(ti.f32, shape=slots)        # |omega|, gathered by viscosity
+        far = [float(v) + 1e4 for v in cfg.domain_hi]   # m; v, lambda and omega stay 0 there
+        self.x[self.sentinel] = far
+        for row in range(2):
+            self.pred[row, self.sentinel] = far
         # Gradient of the solid-boundary density at each particle (all solids; the ball's share).
         self.boundary_grad = ti.Vector.field(3, ti.f32, shape=n_max)
         self.boundary_grad_ball = ti.Vector.field(3, ti.f32, shape=n_max)
@@ -178,6 +189,16 @@ class PBFSolver:
             self.pred[0, i] = self.project(i, self.x[i] + dt * v, True)
 
     @ti.func
+    def kernel_pair(self, r, h, h2, c6, cs):
+        """Poly6 W(r) (1/m^3) and spiky grad W(r) (1/m^4) for an offset r = p_i - p_j (m), exactly
+        zero beyond h. Branch-free, so the neighbour loops that call it vectorise."""
+        r2 = r.norm_sqr()
+        t = ti.max(h2 - r2, 0.0)
+        inv_r = ti.rsqrt(ti.max(r2, 1e-18))
+        u = ti.max(h - r2 * inv_r, 0.0)
+        return c6 * t * t * t, (cs * u * u * inv_r) * r
+
+    @ti.func
     def compute_lambda(self, n: ti.i32, src: ti.i32):
         """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
         h = self.k["h"][None]
@@ -192,20 +213,10 @@ class PBFSolver:
             grad_i = vec3(0.0, 0.0, 0.0)
             sum_sq = 0.0
             for s in range(self.grid.count[i]):
-                r = pi - self.pred[src, self.grid.ids[i, s]]
-                r2 = r.norm_sqr()
-                w = 0.0
-                g = vec3(0.0, 0.0, 0.0)
-                if r2 < h2:
-                    t = h2 - r2
-                    w = c6 * t * t * t
-                    inv_r = ti.rsqrt(ti.max(r2, 1e-18))
-                    u = h - r2 * inv_r
-                    g = (cs * u * u * inv_r) * r
-                    rho += w
-                    grad_i += g
-                    sum_sq += g.norm_sqr()
-                self.pair[i, s] = ti.Vector([g[0], g[1], g[2], w])
+                w, g = self.kernel_pair(pi - self.pred[src, self.grid.ids[i, s]], h, h2, c6, cs)
+                rho += w
+                grad_i += g
+                sum_sq += g.norm_sqr()
             rho_b, grad_b, grad_ball = self.boundary_density(i, pi)
             rho += rho_b
             grad_i += grad_b  # ghosts do not move: they add to grad_i only
@@ -219,28 +230,35 @@ class PBFSolver:
 
     @ti.func
     def apply_correction(self, n: ti.i32, src: ti.i32):
-        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions."""
+        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions.
+
+        The pair terms are recomputed from the same positions compute_lambda saw (cheaper, vectorised,
+        than storing and reloading them)."""
+        h = self.k["h"][None]
+        h2 = h * h
+        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
         sn = ti.cast(self.k["scorr_n"][None], ti.i32)
         for i in range(n):
+            pi = self.pred[src, i]
             lam_i = self.lam[i]
             dp = vec3(0.0, 0.0, 0.0)
             for s in range(self.grid.count[i]):
-                gw = self.pair[i, s]
-                ratio = gw[3] * inv_w_dq
-                scorr = 0.0
-                if sn == 4:
-                    r2 = ratio * ratio
-                    scorr = -sk * r2 * r2
-                else:
-                    scorr = -sk * ratio ** sn
-                dp += (lam_i + self.lam[self.grid.ids[i, s]] + scorr) * ti.Vector([gw[0], gw[1], gw[2]])
+                j = self.grid.ids[i, s]
+                w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
+                # s_corr = -k (W / W(dq))^n, the power by binary exponentiation without branches
+                base = w * inv_w_dq
+                power = 1.0
+                for bit in ti.static(range(SCORR_N_BITS)):
+                    power *= ti.select((sn >> bit) & 1, base, 1.0)
+                    base *= base
+                dp += (lam_i + self.lam[j] - sk * power) * g
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
             if self.ball.active[None]:
                 self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
-            self.pred[1 - src, i] = self.project(i, self.pred[src, i] + dp / rho0, False)
+            self.pred[1 - src, i] = self.project(i, pi + dp / rho0, False)
 
     @ti.func
     def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
@@ -268,47 +286,69 @@ class PBFSolver:
             self.x[i] = p
 
     @ti.func
-    def compute_vorticity(self, n: ti.i32):
-        """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), from the last pair cache."""
+    def compute_vorticity(self, n: ti.i32, last: ti.i32):
+        """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), pair terms at the positions of
+        the last density iteration (pred row `last`)."""
+        h = self.k["h"][None]
+        h2 = h * h
+        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
         rho0 = self.k["rest_density"][None]
         for i in range(n):
+            pi = self.pred[last, i]
+            vi = self.v[i]
             w = vec3(0.0, 0.0, 0.0)
             for s in range(self.grid.count[i]):
-                gw = self.pair[i, s]
-                # grad_{p_j} W_ij = -grad W(r_ij), and the cache holds grad W(r_ij)
-                w -= (self.v[self.grid.ids[i, s]] - self.v[i]).cross(ti.Vector([gw[0], gw[1], gw[2]]))
+                j = self.grid.ids[i, s]
+                _, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
+                # grad_{p_j} W_ij = -grad W(r_ij)
+                w -= (self.v[j] - vi).cross(g)
             self.omega[i] = w / rho0
+            self.omega_norm[i] = self.omega[i].norm()
 
     @ti.func
-    def apply_viscosity(self, n: ti.i32, dt: ti.f32):
+    def viscosity_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
+        """Over i's neighbours: sum_j (v_j - v_i) W_ij / rho0, sum_j |omega_j| grad W_ij and the
+        cohesion pull (zero unless `with_cohesion`). Branch-free, so the loop vectorises."""
+        rho0, spacing = self.k["rest_density"][None], self.k["spacing"][None]
+        pi, xi, vi = self.pred[last, i], self.x[i], self.v[i]
+        dv = vec3(0.0, 0.0, 0.0)
+        eta = vec3(0.0, 0.0, 0.0)
+        pull = vec3(0.0, 0.0, 0.0)
+        for s in range(self.grid.count[i]):
+            j = self.grid.ids[i, s]
+            w, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
+            w /= rho0
+            dv += (self.v[j] - vi) * w
+            eta += self.omega_norm[j] * g
+            if ti.static(with_cohesion):
+                r = xi - self.x[j]
+                dist = r.norm()
+                inv = ti.select(dist > 1e-9, 1.0 / ti.max(dist, 1e-9), 0.0)
+                pull -= ((dist - spacing) * inv * w) * r
+        return dv, eta, pull
+
+    @ti.func
+    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32):
         """XSPH viscosity, vorticity confinement and optional cohesion into v_new, then v <- v_new.
 
-        Pair weights come from the last density iteration (positions one correction earlier).
+        Pair weights at the positions of the last density iteration (pred row `last`), as vorticity.
         """
-        rho0 = self.k["rest_density"][None]
+        h = self.k["h"][None]
+        h2 = h * h
+        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
         c_visc, eps_vort = self.k["xsph"][None], self.k["vorticity"][None]
-        coh, spacing, h = self.k["cohesion"][None], self.k["spacing"][None], self.k["h"][None]
+        coh = self.k["cohesion"][None]
         for i in range(n):
-            vi = self.v[i]
-            dv = vec3(0.0, 0.0, 0.0)
-            eta = vec3(0.0, 0.0, 0.0)
-            pull = vec3(0.0, 0.0, 0.0)
-            for s in range(self.grid.count[i]):
-                j = self.grid.ids[i, s]
-                gw = self.pair[i, s]
-                w = gw[3] / rho0
-                dv += (self.v[j] - vi) * w
-                if eps_vort > 0:
-                    eta += self.omega[j].norm() * ti.Vector([gw[0], gw[1], gw[2]])
-                if coh > 0:
-                    r = self.x[i] - self.x[j]
-                    dist = r.norm()
-                    if dist > 1e-9:
-                        pull -= (dist - spacing) / h * (r / dist) * w
-            vi += c_visc * dv + dt * coh * pull
+            dv, eta, pull = vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0)
+            if coh > 0:
+                dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, True)
+            else:
+                dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, False)
+            vi = self.v[i] + c_visc * dv + (dt * coh / h) * pull
             if eps_vort > 0 and eta.norm() > 1e-12:
                 vi += dt * eps_vort * (eta / eta.norm()).cross(self.omega[i])
             self.v_new[i] = vi
+        ti.loop_config(serialize=True)  # a copy: cheaper on one thread than a parallel launch
         for i in range(n):
             self.v[i] = self.v_new[i]
 
@@ -316,11 +356,13 @@ class PBFSolver:
     def sort_particles(self, n: ti.i32):
         """Permute particle state into the cell order of the last neighbour build (a spatial sort:
         neighbours then sit close in memory). Changes storage only, never the physics' inputs."""
+        ti.loop_config(serialize=True)  # copies: cheaper on one thread than two parallel launches
         for t in range(n):
             j = self.grid.sorted_ids[t]
             self.pred[1, t] = self.x[j]
             self.v_new[t] = self.v[j]
             self.order_scratch[t] = self.order[j]
+        ti.loop_config(serialize=True)
         for t in range(n):
             self.x[t] = self.pred[1, t]
             self.v[t] = self.v_new[t]
@@ -347,8 +389,8 @@ class PBFSolver:
     def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32):
         self.ball.apply_fluid_impulse(n, particle_mass, dt)
         self.finalize(n, src, dt)
-        self.compute_vorticity(n)
-        self.apply_viscosity(n, dt)
+        self.compute_vorticity(n, 1 - src)
+        self.apply_viscosity(n, 1 - src, dt)
 
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""

@@ -120,6 +120,7 @@ class ShapeTable:
 
     @ti.kernel
     def _upload_poses(self, both: ti.types.ndarray(dtype=ti.f32, ndim=4)):
+        ti.loop_config(serialize=True)  # a few tools: a parallel launch would cost more
         for k in range(self.max_tools):
             for a, b in ti.static(ti.ndrange(3, 3)):
                 self.rot_prev[k][a, b] = both[0, k, a, b]

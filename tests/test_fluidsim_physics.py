@@ -240,3 +240,27 @@ def test_cohesion_pulls_a_sparse_blob_together():
 
     assert abs(spread(0.0) - 1.0) < 0.01
     assert spread(2000.0) < 0.98
+
+
+def test_padded_neighbour_lists_change_only_rounding(world):
+    """Lists padded with the sentinel (the CPU default, for vectorised loops) against unpadded
+    lists: the sentinel's terms are exactly zero, so only the summation order differs. After 10
+    inner steps of a moving cup with a ball that rounding (measured 9e-7 m at most) is held to
+    1e-5 m. Later, discontinuous terms (the friction band's edge) amplify it chaotically, to
+    ~1 mm by step 20, as any reordering of the sums would; so the comparison stops at 10."""
+    grid, solver = world.solver.grid, world.solver
+    assert grid.pad_width[None] == 32 and grid.list_capacity % 32 == 0
+    padded = _scripted_run(world, steps=10)
+    counts = grid.count.to_numpy()[:world.num_particles]
+    assert np.all(counts % 32 == 0) and counts.max() <= grid.list_capacity
+    grid.set_pad_width(1)
+    try:
+        plain = _scripted_run(world, steps=10)
+    finally:
+        grid.set_pad_width(32)
+    assert np.abs(padded[0] - plain[0]).max() < 1e-5
+    assert np.abs(padded[2] - plain[2]).max() < 1e-5
+    # the sentinel slot is untouched by the steps: far away, at rest, lambda 0
+    k = solver.sentinel
+    assert solver.x[k][0] > 1e3 and solver.pred[0, k][0] > 1e3 and solver.pred[1, k][0] > 1e3
+    assert solver.lam[k] == 0 and solver.v[k].norm() == 0 and solver.omega_norm[k] == 0
