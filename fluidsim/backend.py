@@ -10,6 +10,56 @@ _initialized_arch: str | None = None
 _ARCHS = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "vulkan": ti.vulkan, "metal": ti.metal}
 
 
+def _memoize_taichi_frontend() -> None:
+    """Make Taichi's Python frontend (1.7) redo less work per compile, with identical results.
+
+    Compiling a kernel with a warm offline cache still runs the frontend, which inlines every
+    ti.func at every call site: each time it reads the function's source again (inspect, tokenize)
+    and formats a source-position message with textwrap for every AST node it visits (~23k for our
+    three solver kernels, 84% of them repeats). Both are memoised here: the source per function
+    object, the message per (source lines, position). Measured: ~0.3-0.4 s of a new process's first
+    step (`python -m tools.bench sim`). FLUIDSIM_TAICHI_FRONTEND_CACHE=0 switches it off.
+    """
+    from taichi.lang import kernel_impl
+    from taichi.lang.ast import ast_transformer_utils
+
+    context = getattr(ast_transformer_utils, "ASTTransformerContext", None)
+    pos_info = getattr(context, "get_pos_info", None)
+    source_lines = getattr(kernel_impl, "getsourcelines", None)
+    source_file = getattr(kernel_impl, "getsourcefile", None)
+    if None in (pos_info, source_lines, source_file) or getattr(pos_info, "memoized", False):
+        return  # another Taichi layout: leave it alone
+    messages: dict = {}
+    sources: dict = {}
+
+    def get_pos_info(self, node):
+        body = getattr(node, "body", None)
+        key = (self.file, self.lineno_offset, self.indent, self.func.func.__name__, type(node).__name__,
+               node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+               body[0].lineno if isinstance(body, list) and body else None,
+               tuple(self.src[node.lineno - 1:node.end_lineno]))
+        message = messages.get(key)
+        if message is None:
+            message = messages[key] = pos_info(self, node)
+        return message
+
+    def getsourcelines(func):
+        if ("lines", func) not in sources:
+            sources["lines", func] = source_lines(func)
+        lines, start = sources["lines", func]
+        return list(lines), start
+
+    def getsourcefile(func):
+        if ("file", func) not in sources:
+            sources["file", func] = source_file(func)
+        return sources["file", func]
+
+    get_pos_info.memoized = True
+    context.get_pos_info = get_pos_info
+    kernel_impl.getsourcelines = getsourcelines
+    kernel_impl.getsourcefile = getsourcefile
+
+
 def init_taichi(arch: str = "cpu") -> str:
     """Initialise Taichi for `arch` (f32, offline kernel cache on) if not done yet; return the arch.
 
@@ -28,6 +78,8 @@ def init_taichi(arch: str = "cpu") -> str:
                   kernel_profiler=os.environ.get("FLUIDSIM_KERNEL_PROFILER", "") == "1")
     if arch == "cpu" and os.environ.get("FLUIDSIM_CPU_THREADS"):
         kwargs["cpu_max_num_threads"] = int(os.environ["FLUIDSIM_CPU_THREADS"])
+    if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
+        _memoize_taichi_frontend()
     ti.init(**kwargs)
     _initialized_arch = arch
     return arch

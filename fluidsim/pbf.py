@@ -369,8 +369,14 @@ class PBFSolver:
             self.order[t] = self.order_scratch[t]
 
     @ti.kernel
-    def reset_order(self, start: ti.i32, stop: ti.i32):
-        for i in range(start, stop):
+    def write_particles(self, start: ti.i32, pos: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                        vel: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        """Particles start.. start+M take positions and velocities (M, 3) and ids equal to their slots
+        (one kernel: a first from_numpy per field costs ~50 ms of compiling in a new process)."""
+        for m in range(pos.shape[0]):
+            i = start + m
+            self.x[i] = vec3(pos[m, 0], pos[m, 1], pos[m, 2])
+            self.v[i] = vec3(vel[m, 0], vel[m, 1], vel[m, 2])
             self.order[i] = i
 
     # --- the kernels: one launch per group of stages (a launch costs ~40 us on a CPU) ----------

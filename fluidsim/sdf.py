@@ -83,11 +83,7 @@ class ShapeTable:
             if isinstance(shape, MeshSDF):
                 offsets[k] = self._mesh_offsets[id(shape)]
                 dims[k] = shape.dims
-        self.kind.from_numpy(kinds)
-        self.prm.from_numpy(prm)
-        self.mesh_offset.from_numpy(offsets)
-        self.mesh_dims.from_numpy(dims)
-        self.count[None] = len(shapes)
+        self._upload_table(kinds, prm, offsets, dims, len(shapes))
 
     def _layout_meshes(self, meshes: list[MeshSDF]) -> None:
         """Place the voxels of every mesh in use one after another; upload only when that changes."""
@@ -117,6 +113,22 @@ class ShapeTable:
         k = len(poses_cur)
         both[0, :k], both[1, :k] = poses_prev, poses_cur
         self._upload_poses(both)
+
+    @ti.kernel
+    def _upload_table(self, kinds: ti.types.ndarray(dtype=ti.i32, ndim=1), prm: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                      offsets: ti.types.ndarray(dtype=ti.i32, ndim=1), dims: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                      count: ti.i32):
+        """Kinds, parameters and mesh layout of every tool slot in one kernel (four from_numpy calls
+        would each compile a kernel of their own in a new process)."""
+        ti.loop_config(serialize=True)
+        for k in range(self.max_tools):
+            self.kind[k] = kinds[k]
+            self.mesh_offset[k] = offsets[k]
+            for a in ti.static(range(8)):
+                self.prm[k][a] = prm[k, a]
+            for a in ti.static(range(3)):
+                self.mesh_dims[k][a] = dims[k, a]
+        self.count[None] = count
 
     @ti.kernel
     def _upload_poses(self, both: ti.types.ndarray(dtype=ti.f32, ndim=4)):

@@ -102,12 +102,8 @@ class World:
         if self.num_particles + m > self.cfg.max_particles:
             raise ValueError(f"{self.num_particles + m} particles exceed SimConfig.max_particles="
                              f"{self.cfg.max_particles}")
-        s = self.solver
-        for field, values in ((s.x, pos), (s.v, vel)):
-            full = field.to_numpy()
-            full[self.num_particles:self.num_particles + m] = values
-            field.from_numpy(full)
-        self.solver.reset_order(self.num_particles, self.num_particles + m)
+        if m:
+            self.solver.write_particles(self.num_particles, np.ascontiguousarray(pos), np.ascontiguousarray(vel))
         self.num_particles += m
         return m
 

@@ -220,3 +220,25 @@ def test_several_meshes_get_their_own_voxels(world, rng):
     pts = rng.uniform(-0.03, 0.03, (200, 3))
     assert np.allclose(world.tool_sdf(0, pts + [0.0, 0.2, 0.0]), a.sdf(pts), atol=1e-5)
     assert np.allclose(world.tool_sdf(1, pts + [0.3, 0.2, 0.0]), b.sdf(pts), atol=1e-5)
+
+
+def test_memoized_frontend_still_reports_where_an_error_is(world):
+    """The frontend memoisation (fluidsim.backend) is active, and a kernel with an error still
+    names the file, the line and the offending source, twice in a row (a memoised message)."""
+    import inspect
+
+    import taichi as ti
+    from taichi.lang.ast import ast_transformer_utils
+
+    assert getattr(ast_transformer_utils.ASTTransformerContext.get_pos_info, "memoized", False)
+
+    @ti.kernel
+    def broken() -> ti.f32:
+        return undefined_name + 1.0  # noqa: F821
+
+    line = inspect.getsourcelines(broken)[1] + 2
+    for _ in range(2):
+        with pytest.raises(Exception) as info:
+            broken()
+        assert f'test_fluidsim_api.py", line {line}' in str(info.value)
+        assert "undefined_name" in str(info.value)
