@@ -159,13 +159,17 @@ class ShapeTable:
         d = BIG
         g = vec3(0.0, 1.0, 0.0)
         if kind == KIND_CONTAINER:
+            # the outer box less the cavity (open at the top): max(d_outer, -d_cavity)
             hx, hz, height, wall = prm[0], prm[1], prm[2], prm[3]
-            d_out, g_out = box_sdf_grad(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
             big = height + 1.0
             d_cav, g_cav = box_sdf_grad(q - vec3(0.0, wall + 0.5 * big, 0.0), vec3(hx, 0.5 * big, hz))
-            d, g = d_out, g_out
-            if -d_cav > d_out:
-                d, g = -d_cav, -g_cav
+            d, g = -d_cav, -g_cav
+            if d_cav >= 0 or q[1] > height:
+                # Not inside the cavity below the rim (where the outer box's distance is negative,
+                # so below -d_cavity >= 0: the common case of the water in a cup skips it).
+                d_out, g_out = box_sdf_grad(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
+                if not (-d_cav > d_out):
+                    d, g = d_out, g_out
         elif kind == KIND_BOX:
             d, g = box_sdf_grad(q, vec3(prm[0], prm[1], prm[2]))
         elif kind == KIND_SPHERE:
