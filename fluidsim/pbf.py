@@ -64,6 +64,9 @@ class PBFSolver:
         # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
         self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
         self.sdf_slack = ti.field(ti.f32, shape=n_max)
+        # Distance (m) to the nearest analytic tool where compute_lambda last evaluated them (BIG if
+        # it skipped them): lets the correction's collision pass skip tools it cannot reach.
+        self.tool_gap = ti.field(ti.f32, shape=n_max)
         self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
         self.skip_far_tools[None] = 1
         self.lo = ti.Vector(list(cfg.domain_lo))
@@ -115,14 +118,19 @@ class PBFSolver:
         grad = vec3(0.0, 0.0, 0.0)
         grad_ball = vec3(0.0, 0.0, 0.0)
         far = self.tools_far(i, p)
+        gap = -BIG if far else BIG   # far: the tools were not measured here (no bound from them)
         for k in range(self.shapes.count[None]):
-            if far and self.shapes.kind[k] != KIND_MESH:
+            mesh = self.shapes.kind[k] == KIND_MESH
+            if far and not mesh:
                 continue
             d, nrm = self.shapes.sdf_normal(k, p)
+            if not mesh:
+                gap = ti.min(gap, d)
             if d < h:
                 r, dr = self.ghost_density(d)
                 rho += r
                 grad += dr * nrm
+        self.tool_gap[i] = gap
         if self.ball.active[None]:
             off = p - self.ball.center[None]
             dist = off.norm()
@@ -150,13 +158,17 @@ class PBFSolver:
         return slack > 0 and (p - self.sdf_anchor[i]).norm_sqr() < slack * slack
 
     @ti.func
-    def project(self, i, p, record: ti.template()):
+    def project(self, i, p, record: ti.template(), moved=BIG):
         """Push predicted position p of particle i out of every tool and the ball, into the box.
-        With `record` (at predict) also set the particle's far-tool slack and anchor."""
+        With `record` (at predict) also set the particle's far-tool slack and anchor. `moved` (m):
+        how far p is from where compute_lambda last measured the analytic tools (`tool_gap`); SDFs
+        are 1-Lipschitz, so if that gap less the move still exceeds the clearance (with 1 um for
+        rounding) no analytic tool can push p and none is evaluated."""
         clearance = self.k["clearance"][None]
         far = False
         if ti.static(not record):
-            far = self.tools_far(i, p)
+            far = self.tools_far(i, p) or (self.skip_far_tools[None] == 1
+                                           and self.tool_gap[i] - moved > clearance + 1e-6)
         slack = BIG
         pushed = False
         for k in range(self.shapes.count[None]):
@@ -258,7 +270,8 @@ class PBFSolver:
             dp += lam_i * self.boundary_grad[i]
             if self.ball.active[None]:
                 self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
-            self.pred[1 - src, i] = self.project(i, pi + dp / rho0, False)
+            step = dp / rho0
+            self.pred[1 - src, i] = self.project(i, pi + step, False, step.norm())
 
     @ti.func
     def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):

@@ -180,7 +180,9 @@ def test_determinism_bit_identical(world):
 
 def test_skipping_far_tools_is_exact(world):
     """The solver skips the tool SDFs of particles provably out of their reach (1-Lipschitz
-    distance bound); that changes no bit of the result (a moving, tilting cup of ~1300 particles)."""
+    distance bounds: from the predicted position for every stage, and from compute_lambda's
+    distances for the correction's collisions); that changes no bit of the result (a moving,
+    tilting cup of ~1300 particles)."""
     def run():
         world.clear()
         cup = BoxContainer(0.2, 0.2, 0.3, 0.02)
@@ -192,13 +194,16 @@ def test_skipping_far_tools_is_exact(world):
             world.set_tool_pose(i, pose)
             world.step()
         far = world.solver.sdf_slack.to_numpy()[:world.num_particles] > 0
-        return world.particle_positions().copy(), world.particle_velocities().copy(), far
+        gap = world.solver.tool_gap.to_numpy()[:world.num_particles]
+        near_but_clear = (gap > 2 * world.solver.k["clearance"][None]) & (gap < 1e3)
+        return world.particle_positions().copy(), world.particle_velocities().copy(), far, near_but_clear
 
-    x_fast, v_fast, far = run()
+    x_fast, v_fast, far, near_but_clear = run()
     assert far.mean() > 0.2              # the skip did happen for a good share of the particles
+    assert near_but_clear.mean() > 0.1   # and the correction's skip for many of the others
     world.solver.skip_far_tools[None] = 0
     try:
-        x_full, v_full, _ = run()
+        x_full, v_full, _, _ = run()
     finally:
         world.solver.skip_far_tools[None] = 1
     assert np.array_equal(x_fast, x_full) and np.array_equal(v_fast, v_full)
