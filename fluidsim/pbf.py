@@ -101,7 +101,7 @@ class PBFSolver:
         s = self.k["spacing"][None]
         c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
         rho, drho = 0.0, 0.0
-        for k in ti.static(range(3)):
+        for k in range(3):  # a runtime loop: one copy of the code at each of the callers
             z = ti.max(dist, 0.0) + (k + 0.5) * s
             if z < h:
                 a = h * h - z * z
@@ -141,13 +141,15 @@ class PBFSolver:
                 rho += f * r
                 grad_ball = (f * dr + df * r) * off / dist
                 grad += grad_ball
-        for a in ti.static(range(3)):  # the floor and the world box's walls
-            d_lo, d_hi = p[a] - self.lo[a], self.hi[a] - p[a]
-            if ti.min(d_lo, d_hi) < h:
-                r_lo, dr_lo = self.ghost_density(d_lo)
-                r_hi, dr_hi = self.ghost_density(d_hi)
-                rho += r_lo + r_hi
-                grad[a] += dr_lo - dr_hi
+        lo, hi = self.lo, self.hi
+        for wall in range(6):  # the floor and the world box's walls (runtime loop: compact code)
+            a = wall // 2
+            lower = wall % 2 == 0
+            d = p[a] - lo[a] if lower else hi[a] - p[a]
+            if d < h:
+                r, dr = self.ghost_density(d)
+                rho += r
+                grad[a] += dr if lower else -dr
         return rho, grad, grad_ball
 
     # --- collisions ------------------------------------------------------------------------------

@@ -16,11 +16,36 @@ vec3 = ti.types.vector(3, ti.f32)
 BIG = 1e6
 
 
+# Small vector helpers written out by component: Taichi's own `@`, `.transpose()` and `.norm()`
+# are Python-level functions that its frontend expands again at every inlined call site (~200 AST
+# nodes per 3x3 product), which made up half of what a new process compiles for the solver.
+@ti.func
+def rotate(m, v):
+    """m @ v for a 3x3 matrix and a 3-vector."""
+    return vec3(m[0, 0] * v[0] + m[0, 1] * v[1] + m[0, 2] * v[2],
+                m[1, 0] * v[0] + m[1, 1] * v[1] + m[1, 2] * v[2],
+                m[2, 0] * v[0] + m[2, 1] * v[1] + m[2, 2] * v[2])
+
+
+@ti.func
+def rotate_back(m, v):
+    """m.T @ v for a 3x3 matrix and a 3-vector."""
+    return vec3(m[0, 0] * v[0] + m[1, 0] * v[1] + m[2, 0] * v[2],
+                m[0, 1] * v[0] + m[1, 1] * v[1] + m[2, 1] * v[2],
+                m[0, 2] * v[0] + m[1, 2] * v[1] + m[2, 2] * v[2])
+
+
+@ti.func
+def length(v):
+    """Euclidean norm of a 3-vector."""
+    return ti.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
 @ti.func
 def sd_box(q, half):
     """Exact signed distance of local point q to an origin-centred box of half extents `half`."""
     d = ti.abs(q) - half
-    return ti.max(d, 0.0).norm() + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
+    return length(ti.max(d, 0.0)) + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
 
 
 @ti.func
@@ -29,7 +54,7 @@ def box_sdf_grad(q, half):
     d = ti.abs(q) - half
     sign = ti.select(q >= 0, 1.0, -1.0)
     outside = ti.max(d, 0.0)
-    out_norm = outside.norm()
+    out_norm = length(outside)
     dist = out_norm + ti.min(ti.max(d[0], ti.max(d[1], d[2])), 0.0)
     g = vec3(0.0, 0.0, 0.0)
     if out_norm > 0:
@@ -173,7 +198,7 @@ class ShapeTable:
         elif kind == KIND_BOX:
             d, g = box_sdf_grad(q, vec3(prm[0], prm[1], prm[2]))
         elif kind == KIND_SPHERE:
-            r = q.norm()
+            r = length(q)
             d = r - prm[0]
             if r > 1e-12:
                 g = q / r
@@ -209,22 +234,23 @@ class ShapeTable:
             val += wx * wy * wz * v
             grad += v * vec3((2 * dx - 1) * wy * wz, (2 * dy - 1) * wx * wz, (2 * dz - 1) * wx * wy)
         outside = (g - gc) * voxel
-        dist_out = outside.norm()
-        n = grad / ti.max(grad.norm(), 1e-12)
+        dist_out = length(outside)
+        n = grad / ti.max(length(grad), 1e-12)
         if dist_out > 1e-9:
-            n = (n + outside / dist_out).normalized()
+            n += outside / dist_out
+            n /= length(n)
         return val + dist_out, n
 
     @ti.func
     def to_local(self, k, p):
-        return self.rot[k].transpose() @ (p - self.pos[k])
+        return rotate_back(self.rot[k], p - self.pos[k])
 
     @ti.func
     def sdf_normal(self, k, p):
         """Signed distance of world point p to tool k at its current pose, and the outward normal
         (world frame)."""
         d, g = self.local_sdf_grad(k, self.to_local(k, p))
-        return d, self.rot[k] @ g
+        return d, rotate(self.rot[k], g)
 
     @ti.func
     def sdf(self, k, p):
@@ -241,4 +267,4 @@ class ShapeTable:
     def displacement(self, k, p):
         """How far the material point of tool k now at world p moved during this substep."""
         q = self.to_local(k, p)
-        return p - (self.rot_prev[k] @ q + self.pos_prev[k])
+        return p - (rotate(self.rot_prev[k], q) + self.pos_prev[k])
