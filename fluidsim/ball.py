@@ -13,7 +13,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .sdf import ShapeTable, vec3
+from .sdf import ShapeTable, dot, length, vec3
 
 
 @ti.data_oriented
@@ -61,7 +61,7 @@ class FloatingBall:
         dp = vec3(0.0, 0.0, 0.0)
         if self.active[None]:
             r = p - self.center[None]
-            dist = r.norm()
+            dist = length(r)
             reach = self.radius[None] + clearance
             if dist < reach:
                 n = vec3(0.0, 1.0, 0.0)
@@ -81,7 +81,7 @@ class FloatingBall:
             if d < rad:
                 c += (rad - d) * n
                 v_tool = self.shapes.displacement(k, c) / dt
-                vn = (v - v_tool).dot(n)
+                vn = dot(v - v_tool, n)
                 if vn < 0:
                     v -= vn * n
         for a in ti.static(range(3)):

@@ -132,7 +132,8 @@ class NeighborGrid:
                         # capacity it writes the last slot again; the overflow flag reports that.
                         j = self.sorted_ids[s]
                         self.ids[i, ti.min(k, last)] = j
-                        k += ti.select(((p - self.sorted_pos[s]).norm_sqr() < h2) & (j != i), 1, 0)
+                        r = p - self.sorted_pos[s]
+                        k += ti.select((r[0] * r[0] + r[1] * r[1] + r[2] * r[2] < h2) & (j != i), 1, 0)
             if k > self.max_neighbors:
                 self.overflow[None] = 1
             ti.atomic_max(self.max_seen[None], k)

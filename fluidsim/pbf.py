@@ -13,11 +13,11 @@ import math
 import numpy as np
 import taichi as ti
 
+from .backend import initialized_arch
 from .ball import FloatingBall
 from .config import SimConfig
-from .backend import initialized_arch
 from .neighbors import MAX_PAD_WIDTH, NeighborGrid
-from .sdf import BIG, ShapeTable, vec3
+from .sdf import BIG, ShapeTable, cross, dot, length, vec3
 from .shapes import KIND_MESH
 
 SCORR_N_BITS = 4
@@ -133,7 +133,7 @@ class PBFSolver:
         self.tool_gap[i] = gap
         if self.ball.active[None]:
             off = p - self.ball.center[None]
-            dist = off.norm()
+            dist = length(off)
             d = dist - self.ball.radius[None]
             if d < h and dist > 1e-9:
                 r, dr = self.ghost_density(d)
@@ -157,7 +157,8 @@ class PBFSolver:
     def tools_far(self, i, p):
         """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
         slack = self.sdf_slack[i]
-        return slack > 0 and (p - self.sdf_anchor[i]).norm_sqr() < slack * slack
+        d = p - self.sdf_anchor[i]
+        return slack > 0 and dot(d, d) < slack * slack
 
     @ti.func
     def project(self, i, p, record: ti.template(), moved=BIG):
@@ -206,7 +207,7 @@ class PBFSolver:
     def kernel_pair(self, r, h, h2, c6, cs):
         """Poly6 W(r) (1/m^3) and spiky grad W(r) (1/m^4) for an offset r = p_i - p_j (m), exactly
         zero beyond h. Branch-free, so the neighbour loops that call it vectorise."""
-        r2 = r.norm_sqr()
+        r2 = dot(r, r)
         t = ti.max(h2 - r2, 0.0)
         inv_r = ti.rsqrt(ti.max(r2, 1e-18))
         u = ti.max(h - r2 * inv_r, 0.0)
@@ -230,7 +231,7 @@ class PBFSolver:
                 w, g = self.kernel_pair(pi - self.pred[src, self.grid.ids[i, s]], h, h2, c6, cs)
                 rho += w
                 grad_i += g
-                sum_sq += g.norm_sqr()
+                sum_sq += dot(g, g)
             rho_b, grad_b, grad_ball = self.boundary_density(i, pi)
             rho += rho_b
             grad_i += grad_b  # ghosts do not move: they add to grad_i only
@@ -240,7 +241,7 @@ class PBFSolver:
             if unilateral > 0.5:
                 c = ti.max(c, 0.0)
             self.density[i] = rho
-            self.lam[i] = -c * rho0 * rho0 / (sum_sq + grad_i.norm_sqr() + eps * rho0 * rho0)
+            self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
 
     @ti.func
     def apply_correction(self, n: ti.i32, src: ti.i32):
@@ -273,7 +274,7 @@ class PBFSolver:
             if self.ball.active[None]:
                 self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
             step = dp / rho0
-            self.pred[1 - src, i] = self.project(i, pi + step, False, step.norm())
+            self.pred[1 - src, i] = self.project(i, pi + step, False, length(step))
 
     @ti.func
     def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
@@ -292,7 +293,7 @@ class PBFSolver:
                 if d < band:
                     tool_disp = self.shapes.displacement(k, p)
                     rel = (p - x) - tool_disp
-                    rel_n = rel.dot(nrm)
+                    rel_n = dot(rel, nrm)
                     rel_t = rel - rel_n * nrm
                     if rel_n < 0:
                         rel_n = -e * rel_n
@@ -316,9 +317,9 @@ class PBFSolver:
                 j = self.grid.ids[i, s]
                 _, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
                 # grad_{p_j} W_ij = -grad W(r_ij)
-                w -= (self.v[j] - vi).cross(g)
+                w -= cross(self.v[j] - vi, g)
             self.omega[i] = w / rho0
-            self.omega_norm[i] = self.omega[i].norm()
+            self.omega_norm[i] = length(self.omega[i])
 
     @ti.func
     def viscosity_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
@@ -337,7 +338,7 @@ class PBFSolver:
             eta += self.omega_norm[j] * g
             if ti.static(with_cohesion):
                 r = xi - self.x[j]
-                dist = r.norm()
+                dist = length(r)
                 inv = ti.select(dist > 1e-9, 1.0 / ti.max(dist, 1e-9), 0.0)
                 pull -= ((dist - spacing) * inv * w) * r
         return dv, eta, pull
@@ -360,8 +361,9 @@ class PBFSolver:
             else:
                 dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, False)
             vi = self.v[i] + c_visc * dv + (dt * coh / h) * pull
-            if eps_vort > 0 and eta.norm() > 1e-12:
-                vi += dt * eps_vort * (eta / eta.norm()).cross(self.omega[i])
+            eta_norm = length(eta)
+            if eps_vort > 0 and eta_norm > 1e-12:
+                vi += dt * eps_vort * cross(eta / eta_norm, self.omega[i])
             self.v_new[i] = vi
         ti.loop_config(serialize=True)  # a copy: cheaper on one thread than a parallel launch
         for i in range(n):

@@ -36,9 +36,21 @@ def rotate_back(m, v):
 
 
 @ti.func
+def dot(a, b):
+    """a . b for 3-vectors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+@ti.func
 def length(v):
     """Euclidean norm of a 3-vector."""
-    return ti.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return ti.sqrt(dot(v, v))
+
+
+@ti.func
+def cross(a, b):
+    """a x b for 3-vectors."""
+    return vec3(a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 @ti.func
@@ -183,20 +195,33 @@ class ShapeTable:
         prm = self.prm[k]
         d = BIG
         g = vec3(0.0, 1.0, 0.0)
-        if kind == KIND_CONTAINER:
-            # the outer box less the cavity (open at the top): max(d_outer, -d_cavity)
+        if kind == KIND_CONTAINER or kind == KIND_BOX:
+            # A box, or the container: its outer box less the cavity (open at the top),
+            # max(d_outer, -d_cavity), the cavity first. A runtime loop over the boxes keeps one
+            # copy of the box code in every kernel that inlines this.
             hx, hz, height, wall = prm[0], prm[1], prm[2], prm[3]
             big = height + 1.0
-            d_cav, g_cav = box_sdf_grad(q - vec3(0.0, wall + 0.5 * big, 0.0), vec3(hx, 0.5 * big, hz))
-            d, g = -d_cav, -g_cav
-            if d_cav >= 0 or q[1] > height:
-                # Not inside the cavity below the rim (where the outer box's distance is negative,
-                # so below -d_cavity >= 0: the common case of the water in a cup skips it).
-                d_out, g_out = box_sdf_grad(q - vec3(0.0, 0.5 * height, 0.0), vec3(hx + wall, 0.5 * height, hz + wall))
-                if not (-d_cav > d_out):
-                    d, g = d_out, g_out
-        elif kind == KIND_BOX:
-            d, g = box_sdf_grad(q, vec3(prm[0], prm[1], prm[2]))
+            container = kind == KIND_CONTAINER
+            for part in range(2 if container else 1):
+                centre = vec3(0.0, 0.0, 0.0)
+                half = vec3(prm[0], prm[1], prm[2])
+                if container and part == 0:
+                    centre = vec3(0.0, wall + 0.5 * big, 0.0)
+                    half = vec3(hx, 0.5 * big, hz)
+                elif container:
+                    centre = vec3(0.0, 0.5 * height, 0.0)
+                    half = vec3(hx + wall, 0.5 * height, hz + wall)
+                d_part, g_part = box_sdf_grad(q - centre, half)
+                if not container:
+                    d, g = d_part, g_part
+                elif part == 0:
+                    d, g = -d_part, -g_part
+                    if d_part < 0 and q[1] <= height:
+                        # inside the cavity below the rim the outer box's distance is negative,
+                        # below -d_cavity >= 0 (the water in a cup): skip it
+                        break
+                elif not (d > d_part):
+                    d, g = d_part, g_part
         elif kind == KIND_SPHERE:
             r = length(q)
             d = r - prm[0]
