@@ -89,6 +89,13 @@ def initialized_arch() -> str | None:
     return _initialized_arch
 
 
+def serial_short_loops() -> bool:
+    """Whether kernels run their short loops (copies, counts, a few tools) on one thread: on the
+    CPU a parallel task costs ~50 us of thread-pool wake-ups here (a futex round trip between the
+    two vCPUs is ~43 us), more than these loops take; a GPU runs them in parallel."""
+    return _initialized_arch in (None, "cpu")
+
+
 def compiled_kernel_count() -> int:
     """How many kernel instances Taichi has materialised in this process (to check for recompiles)."""
     from taichi.lang import impl

@@ -19,6 +19,8 @@ measured). On GPUs the width is 1 (no padding): a thread per particle gains noth
 import numpy as np
 import taichi as ti
 
+from .backend import serial_short_loops
+
 MAX_PAD_WIDTH = 32
 """Largest list padding (the CPU's: 8 vector lanes x 4 unrolled, see the module docstring)."""
 
@@ -36,6 +38,7 @@ class NeighborGrid:
         # list capacity: max_neighbors rounded up so a padded list always fits
         self.list_capacity = -(-max_neighbors // MAX_PAD_WIDTH) * MAX_PAD_WIDTH
         self.sentinel = int(sentinel)
+        self.serial_short = serial_short_loops()
         self.cell_of = ti.field(ti.i32, shape=max_particles)
         self.cell_count = ti.field(ti.i32, shape=self.num_cells)
         self.cell_start = ti.field(ti.i32, shape=self.num_cells + 1)
@@ -77,13 +80,12 @@ class NeighborGrid:
     @ti.func
     def build_lists(self, pos: ti.template(), n, h):
         """The stages of `build`, for inlining into a solver kernel."""
-        # The short stages run serially: a parallel task costs ~50 us of thread-pool dispatch here,
-        # more than these loops take on one thread.
+        # The short stages run serially on the CPU (see backend.serial_short_loops).
         ti.loop_config(serialize=True)
         for _ in range(1):
             self.box_lo[None] = self.grid_dims
             self.box_hi[None] = -ti.Vector([1, 1, 1])
-        ti.loop_config(serialize=True)
+        ti.loop_config(serialize=self.serial_short)
         for i in range(n):
             c = self.cell_coord(pos[0, i])
             ti.atomic_min(self.box_lo[None], c)
@@ -91,10 +93,10 @@ class NeighborGrid:
         lo = self.box_lo[None]
         ext = self.box_hi[None] - lo + 1
         cells = ext[0] * ext[1] * ext[2]
-        ti.loop_config(serialize=True)
+        ti.loop_config(serialize=self.serial_short)
         for c in range(cells):
             self.cell_count[c] = 0
-        ti.loop_config(serialize=True)
+        ti.loop_config(serialize=self.serial_short)
         for i in range(n):
             cell = self.cell_index(self.cell_coord(pos[0, i]), lo, ext)
             self.cell_of[i] = cell

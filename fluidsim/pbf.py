@@ -13,7 +13,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .backend import initialized_arch
+from .backend import initialized_arch, serial_short_loops
 from .ball import FloatingBall
 from .config import SimConfig
 from .neighbors import MAX_PAD_WIDTH, NeighborGrid
@@ -33,6 +33,7 @@ class PBFSolver:
         # Slot n_max is the sentinel that pads the neighbour lists: it sits far outside the world
         # at rest, with lambda 0, so every kernel term it enters is exactly zero.
         self.sentinel = n_max
+        self.serial_short = serial_short_loops()
         self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius,
                                  cfg.cells_per_kernel_radius, sentinel=self.sentinel)
         self.grid.set_pad_width(MAX_PAD_WIDTH if initialized_arch() == "cpu" else 1)
@@ -365,7 +366,7 @@ class PBFSolver:
             if eps_vort > 0 and eta_norm > 1e-12:
                 vi += dt * eps_vort * cross(eta / eta_norm, self.omega[i])
             self.v_new[i] = vi
-        ti.loop_config(serialize=True)  # a copy: cheaper on one thread than a parallel launch
+        ti.loop_config(serialize=self.serial_short)  # a copy (see backend.serial_short_loops)
         for i in range(n):
             self.v[i] = self.v_new[i]
 
@@ -373,13 +374,13 @@ class PBFSolver:
     def sort_particles(self, n: ti.i32):
         """Permute particle state into the cell order of the last neighbour build (a spatial sort:
         neighbours then sit close in memory). Changes storage only, never the physics' inputs."""
-        ti.loop_config(serialize=True)  # copies: cheaper on one thread than two parallel launches
+        ti.loop_config(serialize=self.serial_short)  # copies (see backend.serial_short_loops)
         for t in range(n):
             j = self.grid.sorted_ids[t]
             self.pred[1, t] = self.x[j]
             self.v_new[t] = self.v[j]
             self.order_scratch[t] = self.order[j]
-        ti.loop_config(serialize=True)
+        ti.loop_config(serialize=self.serial_short)
         for t in range(n):
             self.x[t] = self.pred[1, t]
             self.v[t] = self.v_new[t]

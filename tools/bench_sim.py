@@ -88,7 +88,7 @@ print("PROFILE" + json.dumps(buf.getvalue()))
 
 # Offloaded tasks (kernel name -> task index -> stage) of the solver's kernels; the rest: "other".
 _STAGES = {
-    "begin_substep": {1: "predict+collide", 9: "neighbours"},
+    "begin_substep": {1: "predict+collide", 3: "neighbours"},
     "iterate": {1: "lambda", 3: "correction+collide"},
     "end_substep": {1: "finalize", 3: "vorticity", 5: "viscosity", 6: "viscosity"},
 }
