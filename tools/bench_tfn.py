@@ -87,6 +87,7 @@ def _train_step_times(n_points, k, batch, steps, bf16=True, compile_=False, cach
 def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple[float, float, float]:
     """-> (median ms per act() call, of which ms for the plan, best ms per act() call)."""
     policy, cfg = _policy(n_points, k, bf16, False)
+    policy.eval()  # as a loaded checkpoint is (tfn.checkpoint): act() then switches no modes
     rng = np.random.default_rng(1)
     obs = {"points": rng.uniform(0, 0.6, (n_points, 3)).astype(np.float32),
            "classes": rng.choice(3, n_points, p=[0.3, 0.3, 0.4]), "pivot": np.zeros(3, np.float32)}

@@ -118,6 +118,9 @@ class Policy(nn.Module):
     def _evaluating(self):
         """Eval mode (dropout off, BatchNorm running stats) for the block, then the mode it had."""
         was_training = self.training
+        if not was_training:   # already evaluating: walking the module tree twice costs ~0.5 ms
+            yield
+            return
         self.eval()
         try:
             yield
