@@ -6,6 +6,10 @@ Per substep: `predict` (gravity, x* = x + dt v, collisions), neighbour lists (`N
 confinement, optional cohesion). The solver works with number density (1/m^3): C_i = rho_i/rho0 - 1.
 Particle count n is a kernel argument, never a compile-time constant. All sums run over a particle's
 own neighbour list in a fixed order, so results are bit-reproducible on one backend.
+
+Every neighbour loop computes its pair terms (`kernel_pair`) from positions rather than reading a
+stored per-pair cache: with no stores in the loop and no branches, LLVM vectorises it, and the lists
+are padded with a sentinel so that the vector code runs (see `fluidsim.neighbors`).
 """
 
 import math
@@ -65,8 +69,9 @@ class PBFSolver:
         # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
         self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
         self.sdf_slack = ti.field(ti.f32, shape=n_max)
-        # Distance (m) to the nearest analytic tool where compute_lambda last evaluated them (BIG if
-        # it skipped them): lets the correction's collision pass skip tools it cannot reach.
+        # Distance (m) to the nearest analytic tool where compute_lambda last evaluated them (-BIG
+        # where it skipped them as far: no bound): lets the correction's collisions skip tools it
+        # cannot reach.
         self.tool_gap = ti.field(ti.f32, shape=n_max)
         self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
         self.skip_far_tools[None] = 1
