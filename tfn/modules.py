@@ -207,6 +207,15 @@ class MLP(nn.Module):
         self._eval_cache = None
         self._fused_cache = None          # see _fused_eval_weights
 
+    def _folded_state(self) -> list:
+        """The tensors the folded eval layers depend on, read straight from the Linear and BatchNorm
+        modules (walking the module tree with parameters()/buffers() costs ~0.3 ms per act())."""
+        state = [t for lin in self.lins for t in (lin.weight, lin.bias) if t is not None]
+        if self.norms is not None:
+            state += [t for bn in self.norms for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var)
+                      if t is not None]
+        return state
+
     def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
         """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
         `dtype` (default: the compute dtype). Eval: BatchNorm (running statistics) is folded into
@@ -215,9 +224,8 @@ class MLP(nn.Module):
         fold = not self.training
         cacheable = fold and not torch.is_grad_enabled()
         if cacheable:
-            state = list(self.parameters()) + list(self.buffers())
             key = (dtype or self.compute_dtype, first_applied, last_bias,
-                   tuple((t.data_ptr(), t._version) for t in state))
+                   tuple((t.data_ptr(), t._version) for t in self._folded_state()))
             if self._eval_cache is not None and self._eval_cache[0] == key:
                 return self._eval_cache[1]
         dt, last, layers = dtype or self.compute_dtype, len(self.lins) - 1, []
