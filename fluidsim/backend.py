@@ -15,10 +15,11 @@ def _memoize_taichi_frontend() -> None:
 
     Compiling a kernel with a warm offline cache still runs the frontend, which inlines every
     ti.func at every call site: each time it reads the function's source again (inspect, tokenize)
-    and formats a source-position message with textwrap for every AST node it visits (~23k for our
-    three solver kernels, 84% of them repeats). Both are memoised here: the source per function
-    object, the message per (source lines, position). Measured: ~0.3-0.4 s of a new process's first
-    step (`python -m tools.bench sim`). FLUIDSIM_TAICHI_FRONTEND_CACHE=0 switches it off.
+    and formats a source-position message with textwrap for every AST node it visits (thousands per
+    solver kernel, most of them repeats: 84% when this was measured). Both are memoised here: the
+    source per function object, the message per (source lines, position). Measured: 0.3-0.6 s of a
+    new process's first step (`python -m tools.bench sim`, A/B with the switch). Error messages are
+    unchanged. FLUIDSIM_TAICHI_FRONTEND_CACHE=0 switches it off.
     """
     from taichi.lang import kernel_impl
     from taichi.lang.ast import ast_transformer_utils
