@@ -230,7 +230,9 @@ def test_memoized_frontend_still_reports_where_an_error_is(world):
     import taichi as ti
     from taichi.lang.ast import ast_transformer_utils
 
-    assert getattr(ast_transformer_utils.ASTTransformerContext.get_pos_info, "memoized", False)
+    import os
+    if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
+        assert getattr(ast_transformer_utils.ASTTransformerContext.get_pos_info, "memoized", False)
 
     @ti.kernel
     def broken() -> ti.f32:
