@@ -61,6 +61,25 @@ def _memoize_taichi_frontend() -> None:
     kernel_impl.getsourcefile = getsourcefile
 
 
+def cpu_threads() -> int:
+    """Taichi's CPU thread-pool size: FLUIDSIM_CPU_THREADS if set, else 3 per logical core on
+    machines of up to 4 cores, else one per core (Taichi's default).
+
+    Why 3 per core on small machines: on the 2-vCPU machine this project is developed on, 6 pool
+    threads beat 2 in 4 of 5 alternating runs of the 5k-particle bench scene (best env step 8.2e5
+    against 7.5e5 particle-substeps/s on average, medians 12% lower) and at 2k and 10k particles:
+    with more threads queued, a stage is less held up by a vCPU the host has paused. Results do
+    not depend on it (every parallel loop writes per-particle slots; float sums are serial).
+    """
+    if os.environ.get("FLUIDSIM_CPU_THREADS"):
+        value = int(os.environ["FLUIDSIM_CPU_THREADS"])
+        if value < 1:
+            raise ValueError(f"FLUIDSIM_CPU_THREADS must be a positive integer, got {value}")
+        return value
+    cores = os.cpu_count() or 1
+    return 3 * cores if cores <= 4 else cores
+
+
 def init_taichi(arch: str = "cpu") -> str:
     """Initialise Taichi for `arch` (f32, offline kernel cache on) if not done yet; return the arch.
 
@@ -77,8 +96,8 @@ def init_taichi(arch: str = "cpu") -> str:
     kwargs = dict(arch=_ARCHS[arch], default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
                   log_level=ti.WARN, random_seed=0,
                   kernel_profiler=os.environ.get("FLUIDSIM_KERNEL_PROFILER", "") == "1")
-    if arch == "cpu" and os.environ.get("FLUIDSIM_CPU_THREADS"):
-        kwargs["cpu_max_num_threads"] = int(os.environ["FLUIDSIM_CPU_THREADS"])
+    if arch == "cpu":
+        kwargs["cpu_max_num_threads"] = cpu_threads()
     if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
         _memoize_taichi_frontend()
     ti.init(**kwargs)
