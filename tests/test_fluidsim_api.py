@@ -244,3 +244,19 @@ def test_memoized_frontend_still_reports_where_an_error_is(world):
             broken()
         assert f'test_fluidsim_api.py", line {line}' in str(info.value)
         assert "undefined_name" in str(info.value)
+
+
+def test_cpu_thread_count_from_env_or_core_count(monkeypatch):
+    """FLUIDSIM_CPU_THREADS sets Taichi's CPU pool; without it, 3 per core on small machines."""
+    import os
+
+    from fluidsim.backend import cpu_threads
+
+    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "3")
+    assert cpu_threads() == 3
+    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "0")
+    with pytest.raises(ValueError, match="FLUIDSIM_CPU_THREADS"):
+        cpu_threads()
+    monkeypatch.delenv("FLUIDSIM_CPU_THREADS")
+    cores = os.cpu_count() or 1
+    assert cpu_threads() == (3 * cores if cores <= 4 else cores)
