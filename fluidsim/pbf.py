@@ -126,10 +126,7 @@ class PBFSolver:
         far = self.tools_far(i, p)
         gap = -BIG if far else BIG   # far: the tools were not measured here (no bound from them)
         for k in range(self.shapes.count[None]):
-            mesh = self.shapes.kind[k] == KIND_MESH
-            if far and not mesh:
-                continue
-            d, nrm = self.shapes.sdf_normal(k, p)
+            d, nrm, mesh = self.tool_distance(k, p, far)
             if not mesh:
                 gap = ti.min(gap, d)
             if d < h:
@@ -160,6 +157,16 @@ class PBFSolver:
 
     # --- collisions ------------------------------------------------------------------------------
     @ti.func
+    def tool_distance(self, k, p, far):
+        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; an
+        analytic tool is not evaluated when `far` (tools_far) proves it out of reach: BIG then."""
+        mesh = self.shapes.kind[k] == KIND_MESH
+        d, nrm = BIG, vec3(0.0, 1.0, 0.0)
+        if mesh or not far:
+            d, nrm = self.shapes.sdf_normal(k, p)
+        return d, nrm, mesh
+
+    @ti.func
     def tools_far(self, i, p):
         """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
         slack = self.sdf_slack[i]
@@ -181,10 +188,7 @@ class PBFSolver:
         slack = BIG
         pushed = False
         for k in range(self.shapes.count[None]):
-            mesh = self.shapes.kind[k] == KIND_MESH
-            if far and not mesh:
-                continue
-            d, nrm = self.shapes.sdf_normal(k, p)
+            d, nrm, mesh = self.tool_distance(k, p, far)
             if not mesh:
                 slack = ti.min(slack, d)
             if d < clearance:
@@ -210,6 +214,12 @@ class PBFSolver:
             self.pred[0, i] = self.project(i, self.x[i] + dt * v, True)
 
     @ti.func
+    def kernel_constants(self):
+        """h (m), h^2 and the poly6 and spiky normalisations that kernel_pair takes."""
+        h = self.k["h"][None]
+        return h, h * h, self.k["poly6"][None], self.k["spiky"][None]
+
+    @ti.func
     def kernel_pair(self, r, h, h2, c6, cs):
         """Poly6 W(r) (1/m^3) and spiky grad W(r) (1/m^4) for an offset r = p_i - p_j (m), exactly
         zero beyond h. Branch-free, so the neighbour loops that call it vectorise."""
@@ -222,9 +232,7 @@ class PBFSolver:
     @ti.func
     def compute_lambda(self, n: ti.i32, src: ti.i32):
         """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
-        h = self.k["h"][None]
-        h2 = h * h
-        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
+        h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         eps = self.k["epsilon"][None]
         unilateral = self.k["unilateral"][None]
@@ -255,9 +263,7 @@ class PBFSolver:
 
         The pair terms are recomputed from the same positions compute_lambda saw (cheaper, vectorised,
         than storing and reloading them)."""
-        h = self.k["h"][None]
-        h2 = h * h
-        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
+        h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
         sn = ti.cast(self.k["scorr_n"][None], ti.i32)
@@ -293,9 +299,7 @@ class PBFSolver:
             x = self.x[i]
             far = self.tools_far(i, p)
             for k in range(self.shapes.count[None]):
-                if far and self.shapes.kind[k] != KIND_MESH:
-                    continue
-                d, nrm = self.shapes.sdf_normal(k, p)
+                d, nrm, _ = self.tool_distance(k, p, far)
                 if d < band:
                     tool_disp = self.shapes.displacement(k, p)
                     rel = (p - x) - tool_disp
@@ -311,9 +315,7 @@ class PBFSolver:
     def compute_vorticity(self, n: ti.i32, last: ti.i32):
         """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), pair terms at the positions of
         the last density iteration (pred row `last`)."""
-        h = self.k["h"][None]
-        h2 = h * h
-        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
+        h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         for i in range(n):
             pi = self.pred[last, i]
@@ -355,9 +357,7 @@ class PBFSolver:
 
         Pair weights at the positions of the last density iteration (pred row `last`), as vorticity.
         """
-        h = self.k["h"][None]
-        h2 = h * h
-        c6, cs = self.k["poly6"][None], self.k["spiky"][None]
+        h, h2, c6, cs = self.kernel_constants()
         c_visc, eps_vort = self.k["xsph"][None], self.k["vorticity"][None]
         coh = self.k["cohesion"][None]
         for i in range(n):
