@@ -506,17 +506,24 @@ typedef struct {
     float *scratch;                        /* backward: thread part's dp (np * c) and dr (3 * c) */
 } ga_job;
 
+/* the point in slot q of row t's neighbourhood, and its offset (rx, ry, rz) from the centre */
+static inline int64_t ga_neighbour(const ga_job *J, int64_t t, int64_t q, float *rx, float *ry, float *rz) {
+    int64_t i = J->rows[t];
+    const float *ci = J->centres + 3 * i;
+    int64_t j = J->nbr[i * J->k + q];
+    *rx = J->pos[3 * j] - ci[0]; *ry = J->pos[3 * j + 1] - ci[1]; *rz = J->pos[3 * j + 2] - ci[2];
+    return j;
+}
+
 #define GROUPED_AFFINE(SUF, T, LOAD, STORE)                                                     \
 static void *ga_fwd_##SUF(void *arg) {                                                         \
     ga_job *J = (ga_job *)arg;                                                                 \
     int64_t k = J->k, c = J->c;                                                                \
     const float *r0 = J->r, *r1 = J->r + c, *r2 = J->r + 2 * c;                                \
     for (int64_t t = J->lo; t < J->hi; t++) {                                                  \
-        int64_t i = J->rows[t];                                                                \
-        const float *ci = J->centres + 3 * i;                                                  \
         for (int64_t q = 0; q < k; q++) {                                                      \
-            int64_t j = J->nbr[i * k + q];                                                     \
-            float rx = J->pos[3 * j] - ci[0], ry = J->pos[3 * j + 1] - ci[1], rz = J->pos[3 * j + 2] - ci[2]; \
+            float rx, ry, rz;                                                                  \
+            int64_t j = ga_neighbour(J, t, q, &rx, &ry, &rz);                                  \
             const float *pj = J->p + j * c;                                                    \
             T *zr = (T *)J->z + (t * k + q) * c;                                               \
             for (int64_t a = 0; a < c; a++)                                                    \
@@ -532,11 +539,9 @@ static void *ga_bwd_##SUF(void *arg) {                                          
     float *d0 = dr, *d1 = dr + c, *d2 = dr + 2 * c;                                            \
     memset(dp, 0, sizeof(float) * (J->np + 3) * c);                                            \
     for (int64_t t = J->lo; t < J->hi; t++) {                                                  \
-        int64_t i = J->rows[t];                                                                \
-        const float *ci = J->centres + 3 * i;                                                  \
         for (int64_t q = 0; q < k; q++) {                                                      \
-            int64_t j = J->nbr[i * k + q];                                                     \
-            float rx = J->pos[3 * j] - ci[0], ry = J->pos[3 * j + 1] - ci[1], rz = J->pos[3 * j + 2] - ci[2]; \
+            float rx, ry, rz;                                                                  \
+            int64_t j = ga_neighbour(J, t, q, &rx, &ry, &rz);                                  \
             float *dpj = dp + j * c;                                                           \
             const T *g = (const T *)J->dz + (t * k + q) * c;                                   \
             for (int64_t a = 0; a < c; a++) {                                                  \
