@@ -313,6 +313,33 @@ def test_native_ball_query_with_distance_ties():
             assert (idx[q, m:] == chosen[0]).all() and np.isinf(d2[q, m:]).all()
 
 
+def test_native_fps_ties_and_threaded_knn():
+    """On a lattice (exact distance ties everywhere) the C farthest point sampling picks the
+    PyTorch loop's indices (ties to the lowest index, the vectorised argmax included); the C
+    neighbour search split over 2 or 3 threads returns exactly the single-thread arrays (each
+    query is computed alone), for a ball query and for a k-NN."""
+    from tfn import native, pointops
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    rng = np.random.default_rng(3)
+    pts = (rng.integers(0, 9, (1500, 3)) * 0.05).astype(np.float32)      # 729 sites: duplicates too
+    pos, counts = torch.from_numpy(pts)[None], torch.tensor([1500])
+    got = {}
+    for use in (True, False):
+        pointops.USE_NATIVE = use
+        try:
+            got[use] = pointops.farthest_point_sample(pos, counts, 0.3)[0]
+        finally:
+            pointops.USE_NATIVE = True
+    assert torch.equal(got[True], got[False])
+    queries = pts[rng.choice(1500, 700)]
+    for k, r2, order in ((64, 0.04, True), (3, -1.0, False)):
+        one = native.knn(pts, queries, k, r2, order, threads=1)
+        for threads in (2, 3):
+            many = native.knn(pts, queries, k, r2, order, threads=threads)
+            assert np.array_equal(one[0], many[0]) and np.array_equal(one[1], many[1])
+
+
 def _randomise_batch_norm(net, seed):
     g = torch.Generator().manual_seed(seed)
     for m in net.modules():

@@ -54,10 +54,13 @@ void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
         float best = -1.0f;
         int64_t i = 0;
 #ifdef __AVX512F__
-        /* one pass: distance (as sq_dists: no FMA), running minimum, maximum */
+        /* one pass: distance (as sq_dists: no FMA), running minimum, and per lane the maximum and
+           the first index attaining it */
         const __m512 px = _mm512_set1_ps(p[0]), py = _mm512_set1_ps(p[1]), pz = _mm512_set1_ps(p[2]);
         __m512 bv = _mm512_set1_ps(-1.0f);
-        for (; i < n; i += 16) {
+        __m512i bi = _mm512_setzero_si512(), iv = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        const __m512i step = _mm512_set1_epi32(16);
+        for (; i < n; i += 16, iv = _mm512_add_epi32(iv, step)) {
             __mmask16 lanes = n - i >= 16 ? (__mmask16)0xffff : (__mmask16)((1u << (n - i)) - 1);
             __m512 dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, c + i), px);
             __m512 dy = _mm512_sub_ps(_mm512_maskz_loadu_ps(lanes, c + n + i), py);
@@ -65,9 +68,14 @@ void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
             __m512 sq = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(dx, dx), _mm512_mul_ps(dy, dy)), _mm512_mul_ps(dz, dz));
             __m512 v = _mm512_min_ps(sq, _mm512_maskz_loadu_ps(lanes, dist + i));
             _mm512_mask_storeu_ps(dist + i, lanes, v);
-            bv = _mm512_mask_max_ps(bv, lanes, bv, v);
+            __mmask16 up = _mm512_mask_cmp_ps_mask(lanes, v, bv, _CMP_GT_OQ);  /* strict: a lane keeps its first */
+            bv = _mm512_mask_mov_ps(bv, up, v);
+            bi = _mm512_mask_mov_epi32(bi, up, iv);
         }
         best = _mm512_reduce_max_ps(bv);
+        /* the first index attaining the maximum: the lowest of the lanes' first ones */
+        __mmask16 at = _mm512_cmp_ps_mask(bv, _mm512_set1_ps(best), _CMP_EQ_OQ);
+        last = _mm512_mask_reduce_min_epi32(at, bi);
 #else
         sq_dists(c, n, p, d);
         for (; i < n; i++) {
@@ -75,14 +83,18 @@ void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
             dist[i] = v;
             best = v > best ? v : best;
         }
+        last = 0;
+        while (dist[last] != best) last++;        /* the first index attaining the maximum */
 #endif
-        int64_t arg = 0;
-        while (dist[arg] != best) arg++;          /* the first index attaining the maximum */
-        last = arg;
         out[s] = last;
     }
     free(c); free(dist); free(d);
 }
+
+/* (threads section below) run fn over rows [0, m) split over up to `threads` threads */
+static int64_t run_rows(void *(*fn)(void *), const void *tmpl, size_t size, int64_t m, int64_t threads,
+                        int64_t grain);
+#define KNN_GRAIN 128    /* queries per thread at least (a thread start costs ~20-50 us) */
 
 typedef struct { float d; int64_t i; } cand_t;
 /* the total order of neighbours: distance, then the lower index */
@@ -183,17 +195,24 @@ static int64_t select_nearest(const uint32_t *db, const uint32_t *di, int64_t m,
 /* for each of s queries: the k nearest of n points with d2 <= r2 (r2 < 0: no radius), nearest
    first, then by distance (index_order 0) or by index (index_order 1: a ball query, whose max does
    not care, skips the sort); out_i (s, k), out_d (s, k) (missing: index of the nearest found,
-   distance INFINITY) */
-void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2, int64_t k,
-             int64_t index_order, int64_t *out_i, float *out_d) {
-    float *c = soa(pts, n);
+   distance INFINITY). Queries are split over `threads` threads; each is computed alone. */
+typedef struct {
+    int64_t lo, hi, part;                  /* job_rows */
+    const float *c, *qry; int64_t n, k, index_order; float limit; int64_t *out_i; float *out_d;
+} knn_job;
+static void *knn_rows(void *arg) {
+    const knn_job *jb = (const knn_job *)arg;
+    const float *c = jb->c, *qry = jb->qry;
+    const int64_t n = jb->n, k = jb->k, index_order = jb->index_order;
+    const float limit = jb->limit;
+    int64_t *out_i = jb->out_i;
+    float *out_d = jb->out_d;
     float *d = (float *)malloc(sizeof(float) * (n ? n : 1));
     cand_t *cand = (cand_t *)malloc(sizeof(cand_t) * (n ? n : 1));
     uint32_t *db = (uint32_t *)malloc(sizeof(uint32_t) * (n + 16));
     uint32_t *di = (uint32_t *)malloc(sizeof(uint32_t) * (n + 16));
     uint32_t *tmp = (uint32_t *)malloc(sizeof(uint32_t) * (n + 32));
-    float limit = r2 >= 0.0f ? r2 : INFINITY;
-    for (int64_t q = 0; q < s; q++) {
+    for (int64_t q = jb->lo; q < jb->hi; q++) {
         float *bd = out_d + q * k;
         int64_t *bi = out_i + q * k, m = 0;
         if (k <= 4 || !index_order) {     /* keep a sorted buffer while scanning */
@@ -244,7 +263,16 @@ void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2,
         for (int64_t j = 0; j < m; j++) { bd[j] = cand[j].d; bi[j] = cand[j].i; }
         for (int64_t j = m; j < k; j++) { bd[j] = INFINITY; bi[j] = m ? cand[0].i : 0; }
     }
-    free(c); free(d); free(cand); free(db); free(di); free(tmp);
+    free(d); free(cand); free(db); free(di); free(tmp);
+    return NULL;
+}
+
+void tfn_knn(const float *pts, int64_t n, const float *qry, int64_t s, float r2, int64_t k,
+             int64_t index_order, int64_t threads, int64_t *out_i, float *out_d) {
+    float *c = soa(pts, n);
+    knn_job tmpl = {0, 0, 0, c, qry, n, k, index_order, r2 >= 0.0f ? r2 : INFINITY, out_i, out_d};
+    run_rows(knn_rows, &tmpl, sizeof tmpl, s, threads, KNN_GRAIN);
+    free(c);
 }
 
 /* max over the neighbour axis of x (m, k, c) -> y (m, c) and arg (m, c): the first k attaining

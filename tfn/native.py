@@ -70,7 +70,7 @@ def _build() -> ctypes.CDLL | None:
     i64, f32 = ctypes.c_int64, ctypes.c_float
     ptr = ctypes.c_void_p
     lib.tfn_fps.argtypes = [ptr, i64, i64, ptr]
-    lib.tfn_knn.argtypes = [ptr, i64, ptr, i64, f32, i64, i64, ptr, ptr]
+    lib.tfn_knn.argtypes = [ptr, i64, ptr, i64, f32, i64, i64, i64, ptr, ptr]
     for name in ("tfn_max_k_f32", "tfn_max_k_bf16"):
         getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
     for name in ("tfn_linear_max_backward_f32", "tfn_linear_max_backward_bf16"):
@@ -280,12 +280,14 @@ def _dtype_flag(t) -> int:
     return int(name == "bfloat16")
 
 
-def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0, index_order: bool = False):
+def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0, index_order: bool = False,
+        threads: int = 1):
     """k nearest `points` (n, 3) of each query (s, 3), within radius2 if >= 0 -> (idx, d2) (s, k),
-    nearest first, the others by distance or (index_order) by index."""
+    nearest first, the others by distance or (index_order) by index. Queries are split over
+    `threads` threads (each query alone: the same result for any count)."""
     points, queries = _c(points, np.float32), _c(queries, np.float32)
     idx = np.empty((len(queries), k), np.int64)
     d2 = np.empty((len(queries), k), np.float32)
     library().tfn_knn(points.ctypes.data, len(points), queries.ctypes.data, len(queries),
-                      float(radius2), k, int(index_order), idx.ctypes.data, d2.ctypes.data)
+                      float(radius2), k, int(index_order), int(threads), idx.ctypes.data, d2.ctypes.data)
     return idx, d2

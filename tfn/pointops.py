@@ -106,7 +106,7 @@ def _k_smallest_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2
     m, n = centres.shape[0], pts.shape[0]
     if _native_ok(pts):
         ind, vals = native.knn(pts.numpy(), centres.numpy(), k, radius2 if radius2 != math.inf else -1.0,
-                               index_order)
+                               index_order, torch.get_num_threads())
         return torch.from_numpy(vals), torch.from_numpy(ind)
     k_eff = min(k, n)
     rows_per_block = max(1, _BLOCK_PAIRS // max(n, 1))
