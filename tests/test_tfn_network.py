@@ -220,8 +220,9 @@ def test_native_max_over_k_matches_torch_max(dtype):
 
 @pytest.mark.parametrize("bf16", [False, True])
 def test_inference_path_equals_the_autograd_eval_path(bf16):
-    """Under no_grad in eval the network groups neighbourhoods in cache-sized blocks and caches
-    its BatchNorm-folded weights; that is the same function as eval with autograd on (float32:
+    """Under no_grad in eval the network groups neighbourhoods in cache-sized blocks, caches
+    its BatchNorm-folded weights and folds the feature propagation's first BatchNorm into its
+    Linear (bias on the coarse level); that is the same function as eval with autograd on (float32:
     1e-5, rounding of a different summation blocking; bf16: 2e-2 of the output scale), and the
     cache follows a parameter update."""
     from tfn import modules

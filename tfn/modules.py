@@ -216,6 +216,13 @@ class MLP(nn.Module):
                       if t is not None]
         return state
 
+    def eval_layers(self) -> list:
+        """Eval under no_grad: per Linear (weight, bias, None) in the compute dtype with every
+        BatchNorm folded in (cached until a parameter or statistic changes; see _layers)."""
+        if self.training or torch.is_grad_enabled():
+            raise ValueError("eval_layers is for eval mode under torch.no_grad()")
+        return self._layers(False, True)
+
     def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
         """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
         `dtype` (default: the compute dtype). Eval: BatchNorm (running statistics) is folded into
@@ -247,14 +254,14 @@ class MLP(nn.Module):
         return layers
 
     def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True,
-              skip_last: bool = False) -> torch.Tensor:
+              skip_last: bool = False, first_normalized: bool = False) -> torch.Tensor:
         x = x.to(self.compute_dtype)
-        layers = self._layers(first_applied, last_bias)
+        layers = self._layers(first_applied and not first_normalized, last_bias)
         last = len(layers) - 1
         for i, (weight, bias, bn) in enumerate(layers):
             if i == last and skip_last:
                 break
-            if i > 0 or not first_applied:
+            if i > 0 or not (first_applied or first_normalized):
                 x = nn.functional.linear(x, weight, bias)
             if i == last:
                 break
@@ -272,18 +279,23 @@ class MLP(nn.Module):
         return x
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
-                first_applied: bool = False, last_bias: bool = True, skip_last: bool = False) -> torch.Tensor:
+                first_applied: bool = False, last_bias: bool = True, skip_last: bool = False,
+                first_normalized: bool = False) -> torch.Tensor:
         """`first_applied`: x is already the first Linear's output (see PointNetConv);
+        `first_normalized` (eval only): x is already the first layer's output with its BatchNorm
+        applied, as the folded weights of `eval_layers` give it (see FPModule);
         `last_bias=False`: the last Linear's bias is left for the caller to add;
         `skip_last`: return the last Linear's input (the caller applies that Linear)."""
-        want = self.channels[1] if first_applied else self.channels[0]
+        if first_normalized and self.training:
+            raise ValueError("first_normalized needs eval mode (BatchNorm with running statistics)")
+        want = self.channels[1] if (first_applied or first_normalized) else self.channels[0]
         if x.shape[-1] != want:
             raise ValueError(f"{self!r} expects {want} input channels, got {x.shape[-1]}")
         width = self.channels[-2] if skip_last else self.channels[-1]
         if valid is None or bool(valid.all()):
-            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias, skip_last)
+            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias, skip_last, first_normalized)
             return out.reshape(x.shape[:-1] + (width,))
-        rows = self._rows(x[valid], first_applied, last_bias, skip_last)
+        rows = self._rows(x[valid], first_applied, last_bias, skip_last, first_normalized)
         out = rows.new_zeros(x.shape[:-1] + (width,))
         out[valid] = rows
         return out
@@ -512,24 +524,47 @@ class FPModule(nn.Module):
         super().__init__()
         self.k, self.skip = k, skip
         self.nn = mlp
+        self._eval_cache = None           # see _eval_first_layer
+
+    def _eval_first_layer(self, c: int):
+        """Eval: the first Linear with its BatchNorm folded in (MLP.eval_layers), as contiguous
+        (coarse columns, skip columns or None, bias); cached with the folded layers."""
+        layers = self.nn.eval_layers()
+        if self._eval_cache is not None and self._eval_cache[0] is layers:
+            return self._eval_cache[1]
+        w, b, _ = layers[0]
+        split = (w[:, :c].contiguous(), w[:, c:].contiguous() if w.shape[1] > c else None, b)
+        self._eval_cache = (layers, split)
+        return split
 
     def forward(self, x_coarse, x_skip, valid, idx=None, weights=None):
         nn_ = self.nn
         want = x_coarse.shape[-1] + (x_skip.shape[-1] if self.skip and x_skip is not None else 0)
         if want != nn_.channels[0]:
             raise ValueError(f"{nn_!r} expects {nn_.channels[0]} input channels, got {want}")
+        if idx is None and x_coarse.shape[1] != 1:
+            raise ValueError("FPModule without neighbour indices needs one coarse point per cloud")
+        if not nn_.training and not torch.is_grad_enabled():
+            return self._eval_forward(x_coarse, x_skip, valid, idx, weights)
         dt = nn_.compute_dtype
         w = nn_.lins[0].weight.to(dt)
         c = x_coarse.shape[-1]
         h = nn.functional.linear(x_coarse.to(dt), w[:, :c])                     # (B, S, C1)
-        if idx is None:
-            if x_coarse.shape[1] != 1:
-                raise ValueError("FPModule without neighbour indices needs one coarse point per cloud")
-            h = h.expand(-1, valid.shape[1], -1)
-        else:
-            h = interpolate(h, idx, weights)
+        h = h.expand(-1, valid.shape[1], -1) if idx is None else interpolate(h, idx, weights)
         if self.skip and x_skip is not None:
             h = h + nn.functional.linear(x_skip.to(dt), w[:, c:])
         if nn_.norms is None:                    # with BatchNorm the first bias cancels (MLP)
             h = h + nn_.lins[0].bias.to(dt)
         return nn_(h, valid, first_applied=True)
+
+    def _eval_forward(self, x_coarse, x_skip, valid, idx, weights):
+        """Eval: the same function with the first BatchNorm folded into the first Linear, whose
+        bias is added on the coarse level (interpolation weights sum to 1, so interp(W x + b) =
+        interp(W x) + b), and no per-call weight conversions."""
+        nn_ = self.nn
+        w_coarse, w_skip, bias = self._eval_first_layer(x_coarse.shape[-1])
+        h = nn.functional.linear(x_coarse.to(nn_.compute_dtype), w_coarse, bias)   # (B, S, C1)
+        h = h.expand(-1, valid.shape[1], -1) if idx is None else interpolate(h, idx, weights)
+        if self.skip and x_skip is not None:
+            h = h + nn.functional.linear(x_skip.to(nn_.compute_dtype), w_skip)
+        return nn_(h, valid, first_normalized=True)
