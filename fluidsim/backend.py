@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from textwrap import TextWrapper
 
 import taichi as ti
 
@@ -17,9 +18,10 @@ def _memoize_taichi_frontend() -> None:
     ti.func at every call site: each time it reads the function's source again (inspect, tokenize)
     and formats a source-position message with textwrap for every AST node it visits (thousands per
     solver kernel, most of them repeats: 84% when this was measured). Both are memoised here: the
-    source per function object, the message per (source lines, position). Measured: 0.3-0.6 s of a
-    new process's first step (`python -m tools.bench sim`, A/B with the switch). Error messages are
-    unchanged. FLUIDSIM_TAICHI_FRONTEND_CACHE=0 switches it off.
+    source per function object, the message per (source lines, position), and the messages that
+    are still formatted take a one-line shortcut of textwrap (`LineWrapper`). Measured: 0.3-0.6 s
+    of a new process's first step (`python -m tools.bench sim`, A/B with the switch). Error
+    messages are unchanged. FLUIDSIM_TAICHI_FRONTEND_CACHE=0 switches it off.
     """
     from taichi.lang import kernel_impl
     from taichi.lang.ast import ast_transformer_utils
@@ -59,6 +61,27 @@ def _memoize_taichi_frontend() -> None:
     context.get_pos_info = get_pos_info
     kernel_impl.getsourcelines = getsourcelines
     kernel_impl.getsourcefile = getsourcefile
+    if getattr(ast_transformer_utils, "TextWrapper", None) is TextWrapper:
+        ast_transformer_utils.TextWrapper = LineWrapper
+
+
+_PRINTABLE_ASCII = frozenset(chr(c) for c in range(0x20, 0x7F))
+
+
+class LineWrapper(TextWrapper):
+    """textwrap.TextWrapper whose wrap() answers the common case of the frontend's position
+    messages directly: a line of printable ASCII no longer than the width is one line with its
+    trailing spaces dropped (none if it is blank), exactly what TextWrapper's default settings give
+    (tested against it); anything else goes to TextWrapper. ~10 us per call saved, ~8.6k calls in
+    a new process's first step."""
+
+    def wrap(self, text: str) -> list:
+        plain = (len(text) <= self.width and not self.initial_indent and not self.subsequent_indent
+                 and self.drop_whitespace and self.max_lines is None and _PRINTABLE_ASCII.issuperset(text))
+        if not plain:
+            return super().wrap(text)
+        line = text.rstrip(" ")
+        return [line] if line.strip(" ") else []
 
 
 def cpu_threads() -> int:

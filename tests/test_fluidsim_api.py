@@ -246,6 +246,27 @@ def test_memoized_frontend_still_reports_where_an_error_is(world):
         assert "undefined_name" in str(info.value)
 
 
+def test_line_wrapper_wraps_as_textwrap():
+    """LineWrapper's shortcut gives TextWrapper(width=80)'s exact lines for every source line of
+    fluidsim and caret hints of the frontend's shape (blank, trailing spaces, exactly 80 and 81
+    characters, tabs, non-ASCII: the last ones through TextWrapper itself)."""
+    import glob
+    import os
+    import textwrap
+
+    from fluidsim.backend import LineWrapper
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    lines = [line for f in sorted(glob.glob(os.path.join(root, "fluidsim", "*.py")))
+             for line in open(f, encoding="utf-8").read().split("\n")]
+    rng = np.random.default_rng(0)
+    hints = [" " * a + "^" * b + " " * c for a, b, c in rng.integers(0, 60, (2000, 3))]
+    extra = ["", " ", "   ", "a ", " a", "x" * 80, "x" * 81, " " * 79 + "x", "a\tb", "caf\u00e9  ", "a - b-c " * 12]
+    ours, theirs = LineWrapper(width=80), textwrap.TextWrapper(width=80)
+    for text in lines + hints + extra:
+        assert ours.wrap(text) == theirs.wrap(text), repr(text)
+
+
 def test_cpu_thread_count_from_env_or_core_count(monkeypatch):
     """FLUIDSIM_CPU_THREADS sets Taichi's CPU pool; without it, 3 per core on small machines."""
     import os
