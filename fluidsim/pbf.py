@@ -352,8 +352,9 @@ class PBFSolver:
         return dv, eta, pull
 
     @ti.func
-    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32):
-        """XSPH viscosity, vorticity confinement and optional cohesion into v_new, then v <- v_new.
+    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template()):
+        """XSPH viscosity, vorticity confinement and, when `cohesive`, cohesion into v_new, then
+        v <- v_new.
 
         Pair weights at the positions of the last density iteration (pred row `last`), as vorticity.
         """
@@ -361,11 +362,7 @@ class PBFSolver:
         c_visc, eps_vort = self.k["xsph"][None], self.k["vorticity"][None]
         coh = self.k["cohesion"][None]
         for i in range(n):
-            dv, eta, pull = vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0), vec3(0.0, 0.0, 0.0)
-            if coh > 0:
-                dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, True)
-            else:
-                dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, False)
+            dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, cohesive)
             vi = self.v[i] + c_visc * dv + (dt * coh / h) * pull
             eta_norm = length(eta)
             if eps_vort > 0 and eta_norm > 1e-12:
@@ -415,11 +412,13 @@ class PBFSolver:
         self.apply_correction(n, src)
 
     @ti.kernel
-    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32):
+    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template()):
+        """(`cohesive`: compiled with the cohesion term; a world without cohesion never compiles
+        that variant, one neighbour loop less to compile at its first step.)"""
         self.ball.apply_fluid_impulse(n, particle_mass, dt)
         self.finalize(n, src, dt)
         self.compute_vorticity(n, 1 - src)
-        self.apply_viscosity(n, 1 - src, dt)
+        self.apply_viscosity(n, 1 - src, dt, cohesive)
 
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
@@ -429,4 +428,4 @@ class PBFSolver:
         for _ in range(cfg.iterations):
             self.iterate(n, src)
             src = 1 - src
-        self.end_substep(n, src, dt, cfg.particle_mass)
+        self.end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)
