@@ -36,14 +36,24 @@ class FloatingBall:
 
     def set(self, active: bool, radius: float = 0.0, mass: float = 0.0, center=(0, 0, 0), velocity=(0, 0, 0),
             kernel_radius: float = 0.033):
-        if active:
-            self.curvature.from_numpy(curvature_table(radius, kernel_radius, self.table_size))
-            self.table_h[None] = kernel_radius
-        self.active[None] = int(active)
-        self.radius[None] = radius
-        self.mass[None] = mass
-        self.center[None] = list(map(float, center))
-        self.velocity[None] = list(map(float, velocity))
+        table = curvature_table(radius, kernel_radius, self.table_size) if active else np.ones(self.table_size, np.float32)
+        state = np.array([radius, mass, kernel_radius, *center, *velocity], np.float32)
+        self._write_state(int(active), state, table, int(active))
+
+    @ti.kernel
+    def _write_state(self, active: ti.i32, state: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                     table: ti.types.ndarray(dtype=ti.f32, ndim=1), with_table: ti.i32):
+        """Ball state (radius, mass, kernel radius, centre, velocity) and, with_table, its curvature
+        table in one kernel (from Python each first field write compiles an accessor: ~4 ms)."""
+        self.active[None] = active
+        self.radius[None] = state[0]
+        self.mass[None] = state[1]
+        self.center[None] = vec3(state[3], state[4], state[5])
+        self.velocity[None] = vec3(state[6], state[7], state[8])
+        if with_table:
+            self.table_h[None] = state[2]
+            for t in range(self.table_size):
+                self.curvature[t] = table[t]
 
     @ti.func
     def curvature_factor(self, d):

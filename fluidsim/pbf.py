@@ -56,10 +56,7 @@ class PBFSolver:
         self.density = ti.field(ti.f32, shape=n_max)           # number density, last iteration
         self.omega = ti.Vector.field(3, ti.f32, shape=slots)
         self.omega_norm = ti.field(ti.f32, shape=slots)        # |omega|, gathered by viscosity
-        far = [float(v) + 1e4 for v in cfg.domain_hi]   # m; v, lambda and omega stay 0 there
-        self.x[self.sentinel] = far
-        for row in range(2):
-            self.pred[row, self.sentinel] = far
+        self._far = np.asarray(cfg.domain_hi, np.float32) + 1e4   # m; v, lambda and omega stay 0 there
         # Gradient of the solid-boundary density at each particle (all solids; the ball's share).
         self.boundary_grad = ti.Vector.field(3, ti.f32, shape=n_max)
         self.boundary_grad_ball = ti.Vector.field(3, ti.f32, shape=n_max)
@@ -74,16 +71,30 @@ class PBFSolver:
         # cannot reach.
         self.tool_gap = ti.field(ti.f32, shape=n_max)
         self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
-        self.skip_far_tools[None] = 1
         self.lo = ti.Vector(list(cfg.domain_lo))
         self.hi = ti.Vector(list(cfg.domain_hi))
         self.capacity = n_max
         # Runtime scalars (0-d fields): a new config changes values, never the compiled kernels.
-        self.k = {name: ti.field(ti.f32, shape=()) for name in (
-            "h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
-            "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
-            "boundary_scale")}
+        self.k = {name: ti.field(ti.f32, shape=()) for name in self.CONSTANTS}
         self.configure(cfg)
+
+    CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
+                 "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
+                 "boundary_scale")
+    """The runtime constants in `self.k` (0-d f32 fields), in the order `_write_constants` takes."""
+
+    @ti.kernel
+    def _write_constants(self, values: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                         far: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        """All runtime constants and the sentinel's parking place in one kernel (from Python, the
+        first write to each 0-d field compiles an accessor of its own: ~4 ms each in a new process)."""
+        for t in ti.static(range(len(self.CONSTANTS))):
+            self.k[self.CONSTANTS[t]][None] = values[t]
+        p = vec3(far[0], far[1], far[2])
+        self.x[self.sentinel] = p
+        for row in ti.static(range(2)):
+            self.pred[row, self.sentinel] = p
+        self.skip_far_tools[None] = 1
 
     def configure(self, cfg: SimConfig) -> None:
         d = cfg.derived()
@@ -94,8 +105,8 @@ class PBFSolver:
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
                       spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale)
-        for name, value in values.items():
-            self.k[name][None] = value
+        assert set(values) == set(self.CONSTANTS)
+        self._write_constants(np.array([values[name] for name in self.CONSTANTS], np.float32), self._far)
 
     # --- solid boundaries as ghost fluid ------------------------------------------------------
     @ti.func
