@@ -1,6 +1,6 @@
 # PourWater-3D, toolflownet, sized for this 2-vCPU machine: demos + training + evaluation of one
-# ToolFlowNet run within about 60 minutes (measured: 34 min in session 5, ~54 min before; docs/results). Fewer demos,
-# points, neighbours, epochs and evaluation
+# ToolFlowNet run within about 60 minutes (measured: 34 min in session 5, ~54 min before;
+# docs/results). Fewer demos, points, neighbours, epochs and evaluation
 # episodes than the paper (configs/pour3d_toolflownet_paper.yaml); bf16 MLPs.
 task: PourWater-3D
 protocol: cpu
