@@ -530,11 +530,11 @@ class FPModule(nn.Module):
         """Eval: the first Linear with its BatchNorm folded in (MLP.eval_layers), as contiguous
         (coarse columns, skip columns or None, bias); cached with the folded layers."""
         layers = self.nn.eval_layers()
-        if self._eval_cache is not None and self._eval_cache[0] is layers:
-            return self._eval_cache[1]
+        if self._eval_cache is not None and self._eval_cache[0] is layers and self._eval_cache[1] == c:
+            return self._eval_cache[2]
         w, b, _ = layers[0]
         split = (w[:, :c].contiguous(), w[:, c:].contiguous() if w.shape[1] > c else None, b)
-        self._eval_cache = (layers, split)
+        self._eval_cache = (layers, c, split)
         return split
 
     def forward(self, x_coarse, x_skip, valid, idx=None, weights=None):
