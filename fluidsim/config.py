@@ -64,7 +64,9 @@ class SimConfig:
     max_particles: int = 12000
     """Capacity of the particle fields; a scene may use any count up to it (runtime value)."""
     max_neighbors: int = 96
-    """Capacity of each particle's neighbour list (FleX used 96); overflow raises."""
+    """Capacity of each particle's neighbour list (FleX used 96); overflow raises. On the CPU keep it
+    at most 96: the neighbour loops' vector code is tuned for list capacities below 128
+    (`fluidsim.neighbors`; capacities are multiples of 32); more works, slower."""
     cells_per_kernel_radius: int = 2
     """Neighbour-grid cells per kernel radius: 2 checks (5/6)^3 ~ 58% of the candidates of 1."""
     max_tools: int = 4

@@ -11,9 +11,13 @@ order), then list each particle's neighbours within h in a fixed cell order. Lis
 Padding: each list is filled up to a multiple of `pad_width` entries with a sentinel particle (an
 index whose state the solver keeps far from everything, so every kernel term of it is exactly
 zero). On the CPU, LLVM's loop vectorizer turns the solver's neighbour loops into 8-wide vector
-code unrolled 4 times, a body that only runs for trip counts of 32 and more; lists of ~21 real
-neighbours would always take the scalar remainder. Padded to 32 they never do (2x per pass,
-measured). On GPUs the width is 1 (no padding): a thread per particle gains nothing from it.
+code, with a scalar remainder for the last `length % 8` entries; padded to a multiple of 8 the
+lists never take that remainder (2x per pass, measured). The loops run to `length(i)`, which is
+bounded by the list capacity, a compile-time constant below 128: with that bound LLVM knows the trip
+count is small and does not interleave the vector body 4 times (a body that would only run for
+lengths of 32 and more, so lists of ~21 real neighbours would need padding to 32; with padding to 8
+instead, 0.93-1.19e6 -> 1.23-1.25e6 particle-substeps/s at 5k, alternating runs). On GPUs the width
+is 1 (no padding): a thread per particle gains nothing from it.
 """
 
 import numpy as np
@@ -22,7 +26,9 @@ import taichi as ti
 from .backend import serial_short_loops
 
 MAX_PAD_WIDTH = 32
-"""Largest list padding (the CPU's: 8 vector lanes x 4 unrolled, see the module docstring)."""
+"""Largest list padding accepted; list capacities are multiples of it."""
+CPU_PAD_WIDTH = 8
+"""The CPU's list padding: LLVM's vector width for f32 (see the module docstring)."""
 
 
 @ti.data_oriented
@@ -60,6 +66,12 @@ class NeighborGrid:
         if width not in (1, 2, 4, 8, 16, 32) or (width > 1 and self.sentinel < 0):
             raise ValueError(f"pad width must be a power of two <= {MAX_PAD_WIDTH} with a sentinel, got {width}")
         self.pad_width[None] = width
+
+    @ti.func
+    def length(self, i):
+        """Length of particle i's list (padding included). The bound by the list capacity is a no-op
+        that tells LLVM the loop is short (see the module docstring): loop to this, not to count."""
+        return ti.min(self.count[i], self.list_capacity)
 
     @ti.func
     def cell_coord(self, p):
@@ -114,20 +126,24 @@ class NeighborGrid:
             self.sorted_ids[slot] = i
             self.sorted_pos[slot] = pos[0, i]
             self.cell_count[cell] += 1
-        h2 = h * h
         last = self.list_capacity - 1
         for i in range(n):
+            # Values from outside this loop are read from memory where used, and the stores below
+            # keep LLVM from hoisting those reads out of the candidate loop: local copies.
+            h2 = h * h
+            box_lo = self.box_lo[None]
+            box_ext = self.box_hi[None] - box_lo + 1
             p = pos[0, i]
-            c0 = self.cell_coord(p) - lo
-            z_lo, z_hi = ti.max(c0[2] - self.reach, 0), ti.min(c0[2] + self.reach, ext[2] - 1)
+            c0 = self.cell_coord(p) - box_lo
+            z_lo, z_hi = ti.max(c0[2] - self.reach, 0), ti.min(c0[2] + self.reach, box_ext[2] - 1)
             k = 0
             # Cells along z are consecutive in the sorted order: contiguous ranges in a fixed order.
             width = 2 * self.reach + 1
             for column in range(width * width):
                 cx = c0[0] + column // width - self.reach
                 cy = c0[1] + column % width - self.reach
-                if 0 <= cx < ext[0] and 0 <= cy < ext[1]:
-                    row = (cx * ext[1] + cy) * ext[2]
+                if 0 <= cx < box_ext[0] and 0 <= cy < box_ext[1]:
+                    row = (cx * box_ext[1] + cy) * box_ext[2]
                     for s in range(self.cell_start[row + z_lo], self.cell_start[row + z_hi + 1]):
                         # Branch-free append (1.5x faster than a branch that mispredicts): every
                         # candidate is written, the cursor advances only for a neighbour. Past the

@@ -20,7 +20,7 @@ import taichi as ti
 from .backend import initialized_arch, serial_short_loops
 from .ball import FloatingBall
 from .config import SimConfig
-from .neighbors import MAX_PAD_WIDTH, NeighborGrid
+from .neighbors import CPU_PAD_WIDTH, NeighborGrid
 from .sdf import BIG, ShapeTable, cross, dot, length, vec3
 from .shapes import KIND_MESH
 
@@ -40,7 +40,7 @@ class PBFSolver:
         self.serial_short = serial_short_loops()
         self.grid = NeighborGrid(n_max, cfg.max_neighbors, cfg.domain_lo, cfg.domain_hi, cfg.kernel_radius,
                                  cfg.cells_per_kernel_radius, sentinel=self.sentinel)
-        self.grid.set_pad_width(MAX_PAD_WIDTH if initialized_arch() == "cpu" else 1)
+        self.grid.set_pad_width(CPU_PAD_WIDTH if initialized_arch() == "cpu" else 1)
         slots = n_max + 1
         self.x = ti.Vector.field(3, ti.f32, shape=slots)       # positions at substep start
         # Particles are kept in grid-cell order for memory locality (`sort_particles`); order[slot]
@@ -252,7 +252,7 @@ class PBFSolver:
             rho = c6 * h2 * h2 * h2  # self contribution W(0)
             grad_i = vec3(0.0, 0.0, 0.0)
             sum_sq = 0.0
-            for s in range(self.grid.count[i]):
+            for s in range(self.grid.length(i)):
                 w, g = self.kernel_pair(pi - self.pred[src, self.grid.ids[i, s]], h, h2, c6, cs)
                 rho += w
                 grad_i += g
@@ -282,7 +282,7 @@ class PBFSolver:
             pi = self.pred[src, i]
             lam_i = self.lam[i]
             dp = vec3(0.0, 0.0, 0.0)
-            for s in range(self.grid.count[i]):
+            for s in range(self.grid.length(i)):
                 j = self.grid.ids[i, s]
                 w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
                 # s_corr = -k (W / W(dq))^n, the power by binary exponentiation without branches
@@ -332,7 +332,7 @@ class PBFSolver:
             pi = self.pred[last, i]
             vi = self.v[i]
             w = vec3(0.0, 0.0, 0.0)
-            for s in range(self.grid.count[i]):
+            for s in range(self.grid.length(i)):
                 j = self.grid.ids[i, s]
                 _, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
                 # grad_{p_j} W_ij = -grad W(r_ij)
@@ -349,7 +349,7 @@ class PBFSolver:
         dv = vec3(0.0, 0.0, 0.0)
         eta = vec3(0.0, 0.0, 0.0)
         pull = vec3(0.0, 0.0, 0.0)
-        for s in range(self.grid.count[i]):
+        for s in range(self.grid.length(i)):
             j = self.grid.ids[i, s]
             w, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
             w /= rho0

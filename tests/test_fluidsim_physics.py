@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fluidsim import BoxContainer, World, make_pose
+from fluidsim.neighbors import CPU_PAD_WIDTH, MAX_PAD_WIDTH
 from fluidsim.transforms import apply_delta, transform_points, invert_pose
 
 
@@ -254,15 +255,15 @@ def test_padded_neighbour_lists_change_only_rounding(world):
     1e-5 m. Later, discontinuous terms (the friction band's edge) amplify it chaotically, to
     ~1 mm by step 20, as any reordering of the sums would; so the comparison stops at 10."""
     grid, solver = world.solver.grid, world.solver
-    assert grid.pad_width[None] == 32 and grid.list_capacity % 32 == 0
+    assert grid.pad_width[None] == CPU_PAD_WIDTH and grid.list_capacity % MAX_PAD_WIDTH == 0
     padded = _scripted_run(world, steps=10)
     counts = grid.count.to_numpy()[:world.num_particles]
-    assert np.all(counts % 32 == 0) and counts.max() <= grid.list_capacity
+    assert np.all(counts % CPU_PAD_WIDTH == 0) and counts.max() <= grid.list_capacity
     grid.set_pad_width(1)
     try:
         plain = _scripted_run(world, steps=10)
     finally:
-        grid.set_pad_width(32)
+        grid.set_pad_width(CPU_PAD_WIDTH)
     assert np.abs(padded[0] - plain[0]).max() < 1e-5
     assert np.abs(padded[2] - plain[2]).max() < 1e-5
     # the sentinel slot is untouched by the steps: far away, at rest, lambda 0
