@@ -2,7 +2,7 @@
 
 Per substep: `predict` (gravity, x* = x + dt v, collisions), neighbour lists (`NeighborGrid`),
 `iterations` x (`compute_lambda`, `apply_correction` with s_corr and collisions), `finalize`
-(tool friction, v = (x* - x) / dt), then `compute_vorticity` and `apply_viscosity` (XSPH, vorticity
+(tool friction, v = (x* - x) / dt; in the last correction's loop), then `compute_vorticity` and `apply_viscosity` (XSPH, vorticity
 confinement, optional cohesion). The solver works with number density (1/m^3): C_i = rho_i/rho0 - 1.
 Particle count n is a kernel argument, never a compile-time constant. All sums run over a particle's
 own neighbour list in a fixed order, so results are bit-reproducible on one backend.
@@ -269,8 +269,10 @@ class PBFSolver:
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
 
     @ti.func
-    def apply_correction(self, n: ti.i32, src: ti.i32):
-        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions.
+    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32):
+        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions;
+        in the `last` iteration also `finalize` (it needs the particle's own position only, so it
+        shares this loop instead of a parallel pass of its own: one thread-pool dispatch less).
 
         The pair terms are recomputed from the same positions compute_lambda saw (cheaper, vectorised,
         than storing and reloading them)."""
@@ -297,30 +299,32 @@ class PBFSolver:
             if self.ball.active[None]:
                 self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
             step = dp / rho0
-            self.pred[1 - src, i] = self.project(i, pi + step, False, length(step))
+            p = self.project(i, pi + step, False, length(step))
+            self.pred[1 - src, i] = p
+            if last:
+                self.finalize(i, p, dt)
 
     @ti.func
-    def finalize(self, n: ti.i32, src: ti.i32, dt: ti.f32):
-        """Friction and restitution against tools, then velocities from positions; x <- x*."""
+    def finalize(self, i, p, dt):
+        """Friction and restitution against tools at particle i's final position p, then its velocity
+        from positions; x <- p."""
         clearance = self.k["clearance"][None]
         band = clearance + 0.25 * self.k["spacing"][None]
         mu, e = self.k["friction"][None], self.k["restitution"][None]
-        for i in range(n):
-            p = self.pred[src, i]
-            x = self.x[i]
-            far = self.tools_far(i, p)
-            for k in range(self.shapes.count[None]):
-                d, nrm, _ = self.tool_distance(k, p, far)
-                if d < band:
-                    tool_disp = self.shapes.displacement(k, p)
-                    rel = (p - x) - tool_disp
-                    rel_n = dot(rel, nrm)
-                    rel_t = rel - rel_n * nrm
-                    if rel_n < 0:
-                        rel_n = -e * rel_n
-                    p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
-            self.v[i] = (p - x) / dt
-            self.x[i] = p
+        x = self.x[i]
+        far = self.tools_far(i, p)
+        for k in range(self.shapes.count[None]):
+            d, nrm, _ = self.tool_distance(k, p, far)
+            if d < band:
+                tool_disp = self.shapes.displacement(k, p)
+                rel = (p - x) - tool_disp
+                rel_n = dot(rel, nrm)
+                rel_t = rel - rel_n * nrm
+                if rel_n < 0:
+                    rel_n = -e * rel_n
+                p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
+        self.v[i] = (p - x) / dt
+        self.x[i] = p
 
     @ti.func
     def compute_vorticity(self, n: ti.i32, last: ti.i32):
@@ -418,16 +422,15 @@ class PBFSolver:
         self.grid.build_lists(self.pred, n, h)
 
     @ti.kernel
-    def iterate(self, n: ti.i32, src: ti.i32):
+    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32):
         self.compute_lambda(n, src)
-        self.apply_correction(n, src)
+        self.apply_correction(n, src, last, dt)
 
     @ti.kernel
     def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template()):
         """(`cohesive`: compiled with the cohesion term; a world without cohesion never compiles
         that variant, one neighbour loop less to compile at its first step.)"""
         self.ball.apply_fluid_impulse(n, particle_mass, dt)
-        self.finalize(n, src, dt)
         self.compute_vorticity(n, 1 - src)
         self.apply_viscosity(n, 1 - src, dt, cohesive)
 
@@ -436,7 +439,7 @@ class PBFSolver:
         dt = cfg.substep_dt
         self.begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
         src = 0
-        for _ in range(cfg.iterations):
-            self.iterate(n, src)
+        for it in range(cfg.iterations):
+            self.iterate(n, src, int(it == cfg.iterations - 1), dt)
             src = 1 - src
         self.end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)

@@ -89,8 +89,8 @@ print("PROFILE" + json.dumps(buf.getvalue()))
 # Offloaded tasks (kernel name -> task index -> stage) of the solver's kernels; the rest: "other".
 _STAGES = {
     "begin_substep": {1: "predict+collide", 3: "neighbours"},
-    "iterate": {1: "lambda", 3: "correction+collide"},
-    "end_substep": {1: "finalize", 3: "vorticity", 5: "viscosity", 6: "viscosity"},
+    "iterate": {1: "lambda", 3: "correction+collide"},  # finalize runs in the last correction's loop
+    "end_substep": {1: "vorticity", 3: "viscosity", 4: "viscosity"},
 }
 _LINE = re.compile(r"\[\s*[\d.]+%\s+([\d.]+) s\s+\d+x.*\]\s+(\w+?)_c\d+_\d+_kernel_(\d+)_")
 
