@@ -328,57 +328,61 @@ class PBFSolver:
 
     @ti.func
     def compute_vorticity(self, n: ti.i32, last: ti.i32):
-        """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), pair terms at the positions of
-        the last density iteration (pred row `last`)."""
+        """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), and the XSPH-smoothed velocity
+        v_i + c sum_j (v_j - v_i) W_ij / rho0 into v_new (the same pair terms and neighbour velocities:
+        `apply_viscosity` then needs no velocity of a neighbour). Pair terms at the positions of the
+        last density iteration (pred row `last`)."""
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
+        c_visc = self.k["xsph"][None]
         for i in range(n):
             pi = self.pred[last, i]
             vi = self.v[i]
             w = vec3(0.0, 0.0, 0.0)
+            dv = vec3(0.0, 0.0, 0.0)
             for s in range(self.grid.length(i)):
                 j = self.grid.ids[i, s]
-                _, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
+                wij, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
+                rel = self.v[j] - vi
                 # grad_{p_j} W_ij = -grad W(r_ij)
-                w -= cross(self.v[j] - vi, g)
+                w -= cross(rel, g)
+                dv += rel * (wij / rho0)
             self.omega[i] = w / rho0
             self.omega_norm[i] = length(self.omega[i])
+            self.v_new[i] = vi + c_visc * dv
 
     @ti.func
     def viscosity_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
-        """Over i's neighbours: sum_j (v_j - v_i) W_ij / rho0, sum_j |omega_j| grad W_ij and the
-        cohesion pull (zero unless `with_cohesion`). Branch-free, so the loop vectorises."""
+        """Over i's neighbours: sum_j |omega_j| grad W_ij and the cohesion pull (zero unless
+        `with_cohesion`). Branch-free, so the loop vectorises."""
         rho0, spacing = self.k["rest_density"][None], self.k["spacing"][None]
-        pi, xi, vi = self.pred[last, i], self.x[i], self.v[i]
-        dv = vec3(0.0, 0.0, 0.0)
+        pi, xi = self.pred[last, i], self.x[i]
         eta = vec3(0.0, 0.0, 0.0)
         pull = vec3(0.0, 0.0, 0.0)
         for s in range(self.grid.length(i)):
             j = self.grid.ids[i, s]
             w, g = self.kernel_pair(pi - self.pred[last, j], h, h2, c6, cs)
-            w /= rho0
-            dv += (self.v[j] - vi) * w
             eta += self.omega_norm[j] * g
             if ti.static(with_cohesion):
                 r = xi - self.x[j]
                 dist = length(r)
                 inv = ti.select(dist > 1e-9, 1.0 / ti.max(dist, 1e-9), 0.0)
-                pull -= ((dist - spacing) * inv * w) * r
-        return dv, eta, pull
+                pull -= ((dist - spacing) * inv * (w / rho0)) * r
+        return eta, pull
 
     @ti.func
     def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template()):
-        """XSPH viscosity, vorticity confinement and, when `cohesive`, cohesion into v_new, then
-        v <- v_new.
+        """Vorticity confinement and, when `cohesive`, cohesion added to v_new (which holds the XSPH
+        velocity, see compute_vorticity), then v <- v_new.
 
         Pair weights at the positions of the last density iteration (pred row `last`), as vorticity.
         """
         h, h2, c6, cs = self.kernel_constants()
-        c_visc, eps_vort = self.k["xsph"][None], self.k["vorticity"][None]
+        eps_vort = self.k["vorticity"][None]
         coh = self.k["cohesion"][None]
         for i in range(n):
-            dv, eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, cohesive)
-            vi = self.v[i] + c_visc * dv + (dt * coh / h) * pull
+            eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, cohesive)
+            vi = self.v_new[i] + (dt * coh / h) * pull
             eta_norm = length(eta)
             if eps_vort > 0 and eta_norm > 1e-12:
                 vi += dt * eps_vort * cross(eta / eta_norm, self.omega[i])
