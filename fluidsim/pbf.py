@@ -20,6 +20,7 @@ import taichi as ti
 from .backend import initialized_arch, serial_short_loops
 from .ball import FloatingBall
 from .config import SimConfig
+from .launch import FastKernel
 from .neighbors import CPU_PAD_WIDTH, NeighborGrid
 from .sdf import BIG, ShapeTable, cross, dot, length, vec3
 from .shapes import KIND_MESH
@@ -77,6 +78,12 @@ class PBFSolver:
         # Runtime scalars (0-d fields): a new config changes values, never the compiled kernels.
         self.k = {name: ti.field(ti.f32, shape=()) for name in self.CONSTANTS}
         self.configure(cfg)
+        # The kernels of every substep, through the short launch path on the CPU (fluidsim.launch).
+        cpu = initialized_arch() == "cpu"
+        self._begin_substep = FastKernel(self.begin_substep, cpu)
+        self._iterate = FastKernel(self.iterate, cpu)
+        self._end_substep = FastKernel(self.end_substep, cpu)
+        self.sort = FastKernel(self.sort_particles, cpu)
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
@@ -441,9 +448,9 @@ class PBFSolver:
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
         dt = cfg.substep_dt
-        self.begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
+        self._begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
         src = 0
         for it in range(cfg.iterations):
-            self.iterate(n, src, int(it == cfg.iterations - 1), dt)
+            self._iterate(n, src, int(it == cfg.iterations - 1), dt)
             src = 1 - src
-        self.end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)
+        self._end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)

@@ -10,6 +10,8 @@ Distances in metres, negative inside solids, world frame unless a name says loca
 import numpy as np
 import taichi as ti
 
+from .backend import initialized_arch
+from .launch import FastKernel
 from .shapes import KIND_BOX, KIND_CONTAINER, KIND_MESH, KIND_SPHERE, MeshSDF, Shape
 
 vec3 = ti.types.vector(3, ti.f32)
@@ -88,6 +90,7 @@ class ShapeTable:
     def __init__(self, max_tools: int, mesh_voxels: int) -> None:
         self.max_tools = max_tools
         self.mesh_voxels = mesh_voxels
+        self._upload_poses_fast = FastKernel(self._upload_poses, initialized_arch() == "cpu")  # per substep
         self.count = ti.field(ti.i32, shape=())
         self.kind = ti.field(ti.i32, shape=max_tools)
         self.prm = ti.Vector.field(8, ti.f32, shape=max_tools)
@@ -149,7 +152,7 @@ class ShapeTable:
         both[:] = np.eye(4, dtype=np.float32)
         k = len(poses_cur)
         both[0, :k], both[1, :k] = poses_prev, poses_cur
-        self._upload_poses(both)
+        self._upload_poses_fast(both)
 
     @ti.kernel
     def _upload_table(self, kinds: ti.types.ndarray(dtype=ti.i32, ndim=1), prm: ti.types.ndarray(dtype=ti.f32, ndim=2),

@@ -179,6 +179,46 @@ def test_determinism_bit_identical(world):
         assert np.array_equal(u, v)
 
 
+def _launchers(world):
+    s = world.solver
+    return [s._begin_substep, s._iterate, s._end_substep, s.sort, s.shapes._upload_poses_fast]
+
+
+def test_fast_launch_path_is_exact(world):
+    """On the CPU the kernels of every substep go through fluidsim.launch's short path; Taichi's own
+    call runs the same compiled kernels on the same arguments, so a scene (moving cup, water, ball,
+    storage re-sorted every 4 steps) run either way is bit-identical."""
+    assert all(k.fast for k in _launchers(world))
+    fast = _scripted_run(world, steps=20)
+    for k in _launchers(world):
+        k.fast = False
+    try:
+        usual = _scripted_run(world, steps=20)
+    finally:
+        for k in _launchers(world):
+            k.fast = True
+    for u, v in zip(fast, usual):
+        assert np.array_equal(u, v)
+
+
+def test_fast_launch_checks_its_arguments(world):
+    """The short path checks what Taichi's call would: a wrong type or array layout raises a named
+    error instead of reaching the kernel."""
+    _scripted_run(world, steps=1)  # every launcher has its compiled kernel
+    s = world.solver
+    with pytest.raises(TypeError, match="iterate: argument 1 must be an integer"):
+        s._iterate(world.num_particles, 0.5, 0, 0.005)
+    with pytest.raises(TypeError, match="iterate: argument 3 must be a number"):
+        s._iterate(world.num_particles, 0, 0, "0.005")
+    poses = np.zeros((2, s.shapes.max_tools, 4, 4))
+    with pytest.raises(TypeError, match="_upload_poses: argument 0 must be float32"):
+        s.shapes._upload_poses_fast(poses)
+    with pytest.raises(ValueError, match="must have 4 dimensions"):
+        s.shapes._upload_poses_fast(np.zeros((2, 4, 4), np.float32))
+    with pytest.raises(TypeError, match="C-contiguous"):
+        s.shapes._upload_poses_fast(np.zeros((2, s.shapes.max_tools, 4, 8), np.float32)[..., ::2])
+
+
 def test_skipping_far_tools_is_exact(world):
     """The solver skips the tool SDFs of particles provably out of their reach (1-Lipschitz
     distance bounds: from the predicted position for every stage, and from compute_lambda's

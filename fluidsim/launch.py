@@ -1,0 +1,108 @@
+"""A short launch path for the Taichi kernels a step calls many times (CPU).
+
+Taichi's Python call path (argument processing, the template lookup, per-call closures) costs
+40-80 us per launch on this 2-vCPU machine, as much as a small kernel, and a PBF substep makes
+seven launches. `FastKernel` looks the compiled kernel up once per combination of template
+arguments, through Taichi's own call, and afterwards only fills a launch context and launches it
+(37-85 us less per launch, measured on `iterate` with no particles). Results are the same: the
+same compiled kernel runs on the same arguments (tested).
+
+It relies on Taichi 1.7's internal kernel objects (`Kernel.ensure_compiled`, `compiled_kernels`,
+`Program.compile_kernel / launch_kernel`); `pyproject.toml` pins Taichi to 1.7.x, and without them
+a warning says the path is off. With `FLUIDSIM_FAST_LAUNCH=0`, off the CPU (a GPU launch is
+asynchronous, its Python overhead hidden) or for argument kinds it does not fill, kernels are called
+the usual way; `FastKernel.fast` says which.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+from taichi.lang import impl
+from taichi.lang.kernel_impl import template
+from taichi.lang.util import to_numpy_type
+from taichi.types import ndarray_type, primitive_types
+
+_INT, _FLOAT, _ARRAY = range(3)
+
+
+def fast_launch_enabled() -> bool:
+    return os.environ.get("FLUIDSIM_FAST_LAUNCH", "1") != "0"
+
+
+class FastKernel:
+    """Call `bound_kernel` (a @ti.kernel method of a data-oriented object, scalar and C-contiguous
+    numpy array arguments) like the method itself, positionally."""
+
+    def __init__(self, bound_kernel, fast: bool = True) -> None:
+        self._bound = bound_kernel
+        self._compiled: dict[tuple, tuple] = {}
+        self._templates: list[int] = []   # positions (in the caller's arguments) of template arguments
+        self._setters: list[tuple[int, int, object]] = []   # (position, kind, annotation) of the others
+        try:
+            self._kernel = bound_kernel._primal
+            self._owner = bound_kernel._kernel_owner
+            self.name = self._kernel.func.__name__
+            arguments = self._kernel.arguments[1:]  # [0] is the owner (self)
+        except AttributeError:  # not Taichi 1.7's kernel objects
+            self.name, arguments = getattr(bound_kernel, "__name__", "kernel"), []
+            fast = _unavailable("Taichi's kernel objects are not the 1.7 ones") if fast else False
+        for pos, arg in enumerate(arguments):
+            ann = arg.annotation
+            if isinstance(ann, template):
+                self._templates.append(pos)
+            elif ann in (primitive_types.i32, primitive_types.i64):
+                self._setters.append((pos, _INT, ann))
+            elif ann in (primitive_types.f32, primitive_types.f64):
+                self._setters.append((pos, _FLOAT, ann))
+            elif isinstance(ann, ndarray_type.NdarrayType) and id(ann.dtype) in primitive_types.type_ids:
+                self._setters.append((pos, _ARRAY, ann))
+            else:
+                fast = False  # an argument kind this path does not fill: Taichi's own call
+        self.fast = bool(fast) and fast_launch_enabled()
+
+    def __call__(self, *args) -> None:
+        if not self.fast:
+            self._bound(*args)
+            return
+        key = tuple(args[p] for p in self._templates)
+        entry = self._compiled.get(key)
+        if entry is None:
+            self._bound(*args)  # compiles (or loads) and runs it, checking every argument
+            instance = self._kernel.ensure_compiled(self._owner, *args)
+            t_kernel = self._kernel.compiled_kernels[instance]
+            prog = impl.get_runtime().prog
+            self._compiled[key] = (t_kernel, prog, prog.compile_kernel(prog.config(), prog.get_device_caps(), t_kernel))
+            return
+        t_kernel, prog, data = entry
+        ctx = t_kernel.make_launch_context()
+        for slot, (pos, kind, ann) in enumerate(self._setters):
+            value = args[pos]
+            if kind == _INT:
+                if not isinstance(value, (int, np.integer)):
+                    raise TypeError(f"{self.name}: argument {pos} must be an integer, got {type(value).__name__}")
+                ctx.set_arg_int((slot,), int(value))
+            elif kind == _FLOAT:
+                if not isinstance(value, (float, int, np.floating, np.integer)):
+                    raise TypeError(f"{self.name}: argument {pos} must be a number, got {type(value).__name__}")
+                ctx.set_arg_float((slot,), float(value))
+            else:
+                _check_array(self.name, pos, value, ann)
+                ctx.set_arg_external_array_with_shape((slot,), int(value.ctypes.data), value.nbytes, value.shape, 0)
+        prog.launch_kernel(data, ctx)
+
+
+def _unavailable(why: str) -> bool:
+    warnings.warn(f"fluidsim.launch: the short launch path is off ({why}); kernels use Taichi's call",
+                  RuntimeWarning, stacklevel=3)
+    return False
+
+
+def _check_array(name: str, pos: int, value, ann) -> None:
+    if not isinstance(value, np.ndarray) or not value.flags.c_contiguous:
+        raise TypeError(f"{name}: argument {pos} must be a C-contiguous numpy array")
+    if ann.ndim is not None and value.ndim != ann.ndim:
+        raise ValueError(f"{name}: argument {pos} must have {ann.ndim} dimensions, got shape {value.shape}")
+    if value.dtype != np.dtype(to_numpy_type(ann.dtype)):
+        raise TypeError(f"{name}: argument {pos} must be {np.dtype(to_numpy_type(ann.dtype))}, got {value.dtype}")
