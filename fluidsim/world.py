@@ -15,7 +15,7 @@ from . import collision
 from .backend import init_taichi
 from .config import SimConfig
 from .shapes import BoxContainer, Shape
-from .transforms import check_pose, interpolate_pose
+from .transforms import apply_delta, check_pose, delta_between
 
 _SOLVERS: dict[tuple, object] = {}
 
@@ -154,11 +154,13 @@ class World:
         if self.num_particles and self.steps % 4 == 0 and self.steps > 0:
             s.sort(self.num_particles)  # uses the last neighbour build's cell order
         start = [p.copy() for p in self._poses]
+        # each tool's motion about its pivot over the step, applied a fraction per substep
+        # (`interpolate_pose`, with the delta computed once)
+        deltas = [delta_between(a, b, shape.pivot_local) for a, b, shape in zip(start, self._targets, self.tools)]
         prev = start
         for k in range(n_sub):
             alpha = (k + 1) / n_sub
-            cur = [interpolate_pose(a, b, alpha, shape.pivot_local)
-                   for a, b, shape in zip(start, self._targets, self.tools)]
+            cur = [apply_delta(a, shape.pivot_local, alpha * d) for a, d, shape in zip(start, deltas, self.tools)]
             self._upload_poses(prev, cur)
             s.substep(self.num_particles, cfg)
             prev = cur
