@@ -1,6 +1,7 @@
 """Simulator throughput: a moving, tilting container of water at 2k, 5k and 10k particles.
 
-Reports particle-substeps per second, seconds per env step (8 inner steps), the time of a new
+Reports particle-substeps per second, seconds per env step (8 inner steps), the fixed cost of an
+env step (the scene with ~100 particles: launches and thread-pool dispatches), the time of a new
 world's first step in a fresh process (cold: empty Taichi cache; warm: cache filled) and a
 per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
 """
@@ -140,6 +141,11 @@ def run(args) -> dict:
             results["particle_substeps_per_s"] = rate
             results["seconds_per_env_step"] = sec
             results["particles_5k"] = n
+    # What does not scale with the particles (kernel launches, thread-pool dispatches, Python):
+    # the same scene with ~100 particles.
+    i, n, cup = moving_container_scene(world, 100)
+    results["seconds_per_env_step_fixed"], _ = time_env_steps(world, i, cup, steps)
+    print(f"fixed cost per env step (the scene with {n} particles): {results['seconds_per_env_step_fixed']:.4f} s")
     results["profile_5k"] = stage_profile()
     print("profile at 5k (fraction of solver time):", json.dumps(results["profile_5k"]))
     if not args.no_compile:
