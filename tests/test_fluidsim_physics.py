@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fluidsim import BoxContainer, World, make_pose
+from fluidsim.launch import fast_launch_enabled
 from fluidsim.neighbors import CPU_PAD_WIDTH, MAX_PAD_WIDTH
 from fluidsim.transforms import apply_delta, transform_points, invert_pose
 
@@ -188,6 +189,8 @@ def test_fast_launch_path_is_exact(world):
     """On the CPU the kernels of every substep go through fluidsim.launch's short path; Taichi's own
     call runs the same compiled kernels on the same arguments, so a scene (moving cup, water, ball,
     storage re-sorted every 4 steps) run either way is bit-identical."""
+    if not fast_launch_enabled():
+        pytest.skip("FLUIDSIM_FAST_LAUNCH=0")
     assert all(k.fast for k in _launchers(world))
     fast = _scripted_run(world, steps=20)
     for k in _launchers(world):
@@ -204,6 +207,8 @@ def test_fast_launch_path_is_exact(world):
 def test_fast_launch_checks_its_arguments(world):
     """The short path checks what Taichi's call would: a wrong type or array layout raises a named
     error instead of reaching the kernel."""
+    if not fast_launch_enabled():
+        pytest.skip("FLUIDSIM_FAST_LAUNCH=0")
     _scripted_run(world, steps=1)  # every launcher has its compiled kernel
     s = world.solver
     with pytest.raises(TypeError, match="iterate: argument 1 must be an integer"):
