@@ -2,14 +2,17 @@
 
 Per substep: `predict` (gravity, x* = x + dt v, collisions), neighbour lists (`NeighborGrid`),
 `iterations` x (`compute_lambda`, `apply_correction` with s_corr and collisions), `finalize`
-(tool friction, v = (x* - x) / dt; in the last correction's loop), then `compute_vorticity` and `apply_viscosity` (XSPH, vorticity
-confinement, optional cohesion). The solver works with number density (1/m^3): C_i = rho_i/rho0 - 1.
-Particle count n is a kernel argument, never a compile-time constant. All sums run over a particle's
-own neighbour list in a fixed order, so results are bit-reproducible on one backend.
+(tool friction, v = (x* - x) / dt; in the last correction's loop), then `compute_vorticity` (with
+the XSPH sum) and `apply_viscosity` (vorticity confinement, optional cohesion). The solver works with
+number density (1/m^3): C_i = rho_i/rho0 - 1. Particle count n is a kernel argument, never a
+compile-time constant. All sums run over a particle's own neighbour list in a fixed order, so
+results are bit-reproducible on one backend.
 
 Every neighbour loop computes its pair terms (`kernel_pair`) from positions rather than reading a
 stored per-pair cache: with no stores in the loop and no branches, LLVM vectorises it, and the lists
-are padded with a sentinel so that the vector code runs (see `fluidsim.neighbors`).
+are padded with a sentinel so that the vector code runs (see `fluidsim.neighbors`). (A cache filled
+by compute_lambda through local arrays, the one store LLVM can prove harmless there, cost lambda
+more than it saved the other loops: measured.)
 """
 
 import math
@@ -83,7 +86,7 @@ class PBFSolver:
         self._begin_substep = FastKernel(self.begin_substep, cpu)
         self._iterate = FastKernel(self.iterate, cpu)
         self._end_substep = FastKernel(self.end_substep, cpu)
-        self.sort = FastKernel(self.sort_particles, cpu)
+        self._sort_particles = FastKernel(self.sort_particles, cpu)
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
@@ -444,6 +447,11 @@ class PBFSolver:
         self.ball.apply_fluid_impulse(n, particle_mass, dt)
         self.compute_vorticity(n, 1 - src)
         self.apply_viscosity(n, 1 - src, dt, cohesive)
+
+    def sort_storage(self, n: int) -> None:
+        """Put the first n particles' state in the cell order of the last neighbour build
+        (`sort_particles`, through the short launch path)."""
+        self._sort_particles(n)
 
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""

@@ -152,7 +152,7 @@ class World:
         cfg, s = self.cfg, self.solver
         n_sub = cfg.substeps
         if self.num_particles and self.steps % 4 == 0 and self.steps > 0:
-            s.sort(self.num_particles)  # uses the last neighbour build's cell order
+            s.sort_storage(self.num_particles)  # the last neighbour build's cell order
         start = [p.copy() for p in self._poses]
         # each tool's motion about its pivot over the step, applied a fraction per substep
         # (`interpolate_pose`, with the delta computed once)

@@ -182,7 +182,7 @@ def test_determinism_bit_identical(world):
 
 def _launchers(world):
     s = world.solver
-    return [s._begin_substep, s._iterate, s._end_substep, s.sort, s.shapes._upload_poses_fast]
+    return [s._begin_substep, s._iterate, s._end_substep, s._sort_particles, s.shapes._upload_poses_fast]
 
 
 def test_fast_launch_path_is_exact(world):
