@@ -89,10 +89,12 @@ def cpu_threads() -> int:
     machines of up to 4 cores, else one per core (Taichi's default).
 
     Why 3 per core on small machines: on the 2-vCPU machine this project is developed on, 6 pool
-    threads beat 2 in 4 of 5 alternating runs of the 5k-particle bench scene (best env step 8.2e5
-    against 7.5e5 particle-substeps/s on average, medians 12% lower) and at 2k and 10k particles:
-    with more threads queued, a stage is less held up by a vCPU the host has paused. Results do
-    not depend on it (every parallel loop writes per-particle slots; float sums are serial).
+    threads beat 2 in 4 of 5 alternating runs of the 5k-particle bench scene (session 3: best env
+    step 8.2e5 against 7.5e5 particle-substeps/s on average; session 6, after the solver's later
+    changes: 4 of 5 again, 1.04-1.39e6 against 0.90-1.28e6) and at 2k and 10k particles: with more
+    threads queued, a stage is less held up by a vCPU the host has paused. 12 threads were a coin
+    flip at 5k and worse at 10k (6 of 8 pairs), 24 worse. Results do not depend on it (every
+    parallel loop writes per-particle slots; float sums are serial).
     """
     if os.environ.get("FLUIDSIM_CPU_THREADS"):
         value = int(os.environ["FLUIDSIM_CPU_THREADS"])
