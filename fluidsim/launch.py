@@ -19,12 +19,13 @@ import os
 import warnings
 
 import numpy as np
+import taichi as ti
 from taichi.lang import impl
-from taichi.lang.kernel_impl import template
-from taichi.lang.util import to_numpy_type
-from taichi.types import ndarray_type, primitive_types
+from taichi.types.ndarray_type import NdarrayType
 
 _INT, _FLOAT, _ARRAY = range(3)
+_ARRAY_DTYPES = {ti.f32: np.dtype(np.float32), ti.f64: np.dtype(np.float64), ti.i32: np.dtype(np.int32),
+                 ti.i64: np.dtype(np.int64)}
 
 
 def fast_launch_enabled() -> bool:
@@ -50,13 +51,13 @@ class FastKernel:
             fast = _unavailable("Taichi's kernel objects are not the 1.7 ones") if fast else False
         for pos, arg in enumerate(arguments):
             ann = arg.annotation
-            if isinstance(ann, template):
+            if isinstance(ann, ti.template):
                 self._templates.append(pos)
-            elif ann in (primitive_types.i32, primitive_types.i64):
+            elif ann in (ti.i32, ti.i64):
                 self._setters.append((pos, _INT, ann))
-            elif ann in (primitive_types.f32, primitive_types.f64):
+            elif ann in (ti.f32, ti.f64):
                 self._setters.append((pos, _FLOAT, ann))
-            elif isinstance(ann, ndarray_type.NdarrayType) and id(ann.dtype) in primitive_types.type_ids:
+            elif isinstance(ann, NdarrayType) and ann.dtype in _ARRAY_DTYPES:
                 self._setters.append((pos, _ARRAY, ann))
             else:
                 fast = False  # an argument kind this path does not fill: Taichi's own call
@@ -104,5 +105,5 @@ def _check_array(name: str, pos: int, value, ann) -> None:
         raise TypeError(f"{name}: argument {pos} must be a C-contiguous numpy array")
     if ann.ndim is not None and value.ndim != ann.ndim:
         raise ValueError(f"{name}: argument {pos} must have {ann.ndim} dimensions, got shape {value.shape}")
-    if value.dtype != np.dtype(to_numpy_type(ann.dtype)):
-        raise TypeError(f"{name}: argument {pos} must be {np.dtype(to_numpy_type(ann.dtype))}, got {value.dtype}")
+    if value.dtype != _ARRAY_DTYPES[ann.dtype]:
+        raise TypeError(f"{name}: argument {pos} must be {_ARRAY_DTYPES[ann.dtype]}, got {value.dtype}")
