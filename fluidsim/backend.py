@@ -6,6 +6,8 @@ from textwrap import TextWrapper
 
 import taichi as ti
 
+from . import cpu_pool
+
 _initialized_arch: str | None = None
 
 _ARCHS = {"cpu": ti.cpu, "cuda": ti.cuda, "gpu": ti.gpu, "vulkan": ti.vulkan, "metal": ti.metal}
@@ -86,7 +88,9 @@ class LineWrapper(TextWrapper):
 
 def cpu_threads() -> int:
     """Taichi's CPU thread-pool size: FLUIDSIM_CPU_THREADS if set, else 3 per logical core on
-    machines of up to 4 cores, else one per core (Taichi's default).
+    machines of up to 4 cores, else one per core (Taichi's default). Taichi's pool runs the parallel
+    loops only where fluidsim's (`fluidsim.cpu_pool`, one thread per core) is off; its size also
+    bounds the thread ids that fluidsim's pool hands out, and is never below fluidsim's.
 
     Why 3 per core on small machines: on the 2-vCPU machine this project is developed on, 6 pool
     threads beat 2 in 4 of 5 alternating runs of the 5k-particle bench scene (session 3: best env
@@ -123,10 +127,13 @@ def init_taichi(arch: str = "cpu") -> str:
                   kernel_profiler=os.environ.get("FLUIDSIM_KERNEL_PROFILER", "") == "1")
     if arch == "cpu":
         kwargs["cpu_max_num_threads"] = cpu_threads()
+        pool = cpu_pool.pool_kind()  # raises on a bad value before Taichi starts
     if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
         _memoize_taichi_frontend()
     ti.init(**kwargs)
     _initialized_arch = arch
+    if arch == "cpu" and pool == "fluidsim":
+        cpu_pool.install()
     return arch
 
 

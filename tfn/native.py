@@ -21,10 +21,7 @@ system C compiler (`cc`, override with $CC; -march=native when available) into $
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import subprocess
-import tempfile
 
 import numpy as np
 
@@ -32,7 +29,6 @@ _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native.
 with open(_SOURCE_FILE) as _f:
     _SOURCE = _f.read()
 
-_BUILD_TAG = "O3 no-fp-contract pthread march=native|plain"   # part of the cache key
 _lib = None
 _tried = False
 
@@ -40,29 +36,15 @@ _tried = False
 def _build() -> ctypes.CDLL | None:
     if os.environ.get("TFN_NATIVE", "1") == "0":
         return None
-    cache = os.environ.get("TFN_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "tfn"))
-    tag = hashlib.sha1((_SOURCE + _BUILD_TAG).encode()).hexdigest()[:12]
-    lib_path = os.path.join(cache, f"pointops_{tag}.so")
-    if not os.path.isfile(lib_path):
-        try:
-            os.makedirs(cache, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:
-                src = os.path.join(tmp, "pointops.c")
-                with open(src, "w") as f:
-                    f.write(_SOURCE)
-                out = os.path.join(tmp, "pointops.so")
-                cc = os.environ.get("CC", "cc")
-                base = [cc, "-O3", "-ffp-contract=off", "-fPIC", "-shared", "-pthread", src, "-o", out, "-lm"]
-                # this CPU's vector units if the compiler can (-ffp-contract=off keeps the float
-                # arithmetic, hence the indices, the same); no OpenMP: torch has its own threads
-                for extra in (["-march=native"], []):
-                    if subprocess.run(base + extra, capture_output=True, timeout=120).returncode == 0:
-                        break
-                else:
-                    return None
-                os.replace(out, lib_path)
-        except (OSError, subprocess.SubprocessError):
-            return None
+    from fluidsim.native_build import build_shared_library, cache_dir  # (imports Taichi: only when building)
+
+    # this CPU's vector units if the compiler can (-ffp-contract=off keeps the float arithmetic,
+    # hence the indices, the same); no OpenMP: torch has its own threads
+    base = ["-O3", "-ffp-contract=off", "-pthread"]
+    lib_path = build_shared_library("pointops", _SOURCE, cache_dir("TFN_CACHE", "tfn"),
+                                    [base + ["-march=native"], base], libraries=("m",))
+    if lib_path is None:
+        return None
     try:
         lib = ctypes.CDLL(lib_path)
     except OSError:
