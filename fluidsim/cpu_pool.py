@@ -24,6 +24,7 @@ spins before it sleeps (default 300: a substep's kernels follow each other withi
 between env steps mostly not). One worker per extra core: two workers on this 2-vCPU machine were
 slower (1.05-1.17e6 against 1.41-1.59e6 at 5k), spinning threads then compete for the vCPUs.
 """
+import contextlib
 import ctypes
 import os
 import struct
@@ -46,6 +47,7 @@ PROBE_ITEMS = 4096   # several blocks of Taichi's CPU range-for (>= 512 items ea
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "cpu_pool.c")
 _active: dict | None = None
 _lib = None
+_switch: dict = {}   # the runtime's parallel_for slot and the two values it can hold
 
 
 def pool_kind() -> str:
@@ -74,6 +76,20 @@ def spin_microseconds() -> int:
 def active() -> dict | None:
     """{'workers', 'spin_us'} of the installed pool, None while Taichi's own pool runs the loops."""
     return None if _active is None else dict(_active)
+
+
+@contextlib.contextmanager
+def taichi_pool():
+    """Within the block Taichi's own pool runs the parallel loops (for comparisons in one process;
+    nothing changes where fluidsim's pool is not active). Not thread-safe: call between launches."""
+    if not _switch:
+        yield
+        return
+    _switch["slot"].value = _switch["taichi"]
+    try:
+        yield
+    finally:
+        _switch["slot"].value = _switch["fluidsim"]
 
 
 def stats() -> dict:
@@ -122,6 +138,7 @@ def install(threads: int | None = None, spin_us: int | None = None) -> bool:
         return _off("the probe kernel did not run through it correctly")
     _lib = lib
     _active = {"workers": lib.fluidsim_pool_workers(), "spin_us": spin_us}
+    _switch.update(slot=slot, taichi=old, fluidsim=slot.value)
     return True
 
 
@@ -142,6 +159,7 @@ def _load_library():
     lib = ctypes.CDLL(path)
     lib.fluidsim_parallel_for_address.restype = ctypes.c_void_p
     lib.fluidsim_pool_start.argtypes = [ctypes.c_int, ctypes.c_long]
+    lib.fluidsim_pool_workers.restype = ctypes.c_int
     for name in ("fluidsim_pool_calls", "fluidsim_pool_jobs", "fluidsim_pool_wakes"):
         getattr(lib, name).restype = ctypes.c_longlong
     return lib

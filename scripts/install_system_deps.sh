@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Debian packages the project needs: Open3D links libusb; its headless renderer needs Vulkan (Mesa).
+# Debian packages the project needs: Open3D links libusb; its headless renderer needs Vulkan (Mesa);
+# a C compiler builds fluidsim's CPU thread pool and tfn's native kernels on first use.
 set -euo pipefail
-pkgs=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers)
+pkgs=(libusb-1.0-0 libvulkan1 mesa-vulkan-drivers gcc libc6-dev)
 missing=()
 if ! command -v dpkg >/dev/null 2>&1; then
   echo "install_system_deps: not a Debian-like system; make sure these are installed: ${pkgs[*]}" >&2

@@ -1,0 +1,91 @@
+"""fluidsim's CPU thread pool (fluidsim.cpu_pool): it runs Taichi's parallel loops, correctly and
+with the same results as Taichi's own pool; its settings are checked."""
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import taichi as ti
+
+from fluidsim import cpu_pool
+
+from test_fluidsim_physics import _scripted_run
+
+
+def _pool_or_skip():
+    if cpu_pool.pool_kind() != "fluidsim":
+        pytest.skip("FLUIDSIM_CPU_POOL=taichi")
+    if cpu_pool.active() is None:
+        pytest.fail("fluidsim's CPU pool is not active (see the RuntimeWarning of fluidsim.cpu_pool)")
+
+
+@ti.kernel
+def _fill(out: ti.types.ndarray(dtype=ti.i32, ndim=1), n: ti.i32, salt: ti.i32):
+    for i in range(n):
+        out[i] = 7 * i + salt
+    for i in range(n):  # a second loop of the same kernel, right behind the first
+        out[i] += 1
+
+
+def test_pool_runs_every_block_once(world):
+    """Loops of 1 to 100k items, run back to back and after pauses longer than the workers' spin
+    (so that they sleep and are woken): every item is written exactly once per loop, and the loops
+    go through the pool (its call counter), some with a sleeping worker woken (its wake counter)."""
+    _pool_or_skip()
+    before = cpu_pool.stats()
+    for rep in range(3):
+        for n in (1, 2, 511, 512, 513, 4096, 5001, 100_000):
+            out = np.full(n, -1, np.int32)
+            _fill(out, n, rep)
+            assert np.array_equal(out, 7 * np.arange(n, dtype=np.int32) + rep + 1), (rep, n)
+            if rep == 1:
+                time.sleep(2 * cpu_pool.active()["spin_us"] * 1e-6 + 0.002)
+    after = cpu_pool.stats()
+    assert after["calls"] - before["calls"] >= 3 * 8 * 2
+    if cpu_pool.active()["workers"] > 0:
+        assert after["jobs"] > before["jobs"]
+        assert after["wakes"] > before["wakes"]
+
+
+def test_pool_results_match_taichi_pool(world):
+    """A scene (moving cup, water, ball) run on fluidsim's pool and on Taichi's is bit-identical:
+    every block of a loop writes its own particles' slots whichever thread runs it."""
+    _pool_or_skip()
+    calls = cpu_pool.stats()["calls"]
+    ours = _scripted_run(world, steps=20)
+    assert cpu_pool.stats()["calls"] > calls
+    with cpu_pool.taichi_pool():
+        calls = cpu_pool.stats()["calls"]
+        theirs = _scripted_run(world, steps=20)
+        assert cpu_pool.stats()["calls"] == calls  # nothing went through fluidsim's pool
+    for u, v in zip(ours, theirs):
+        assert np.array_equal(u, v)
+
+
+def test_pool_settings_are_checked(monkeypatch):
+    monkeypatch.setenv("FLUIDSIM_CPU_POOL", "openmp")
+    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL"):
+        cpu_pool.pool_kind()
+    monkeypatch.setenv("FLUIDSIM_CPU_POOL_SPIN_US", "-1")
+    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL_SPIN_US"):
+        cpu_pool.spin_microseconds()
+    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "0")
+    with pytest.raises(ValueError, match="FLUIDSIM_CPU_THREADS"):
+        cpu_pool.pool_threads()
+
+
+def test_without_a_compiler_taichi_pool_runs_with_a_warning(tmp_path):
+    """No C compiler (and no cached build): a RuntimeWarning names the cause, Taichi's pool runs the
+    loops, and the world still steps."""
+    code = ("import warnings; warnings.simplefilter('always')\n"
+            "from fluidsim import World, cpu_pool\n"
+            "w = World(); w.add_fluid_block((-0.05, 0.02, -0.05), (0.05, 0.1, 0.05)); w.step()\n"
+            "print('ACTIVE', cpu_pool.active(), cpu_pool.stats()['calls'])\n")
+    env = dict(os.environ, CC=str(tmp_path / "no-such-cc"), FLUIDSIM_CACHE=str(tmp_path / "cache"),
+               FLUIDSIM_CPU_POOL="fluidsim")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "ACTIVE None 0" in done.stdout
+    assert "fluidsim's CPU thread pool is off (cannot build cpu_pool.c" in done.stderr
