@@ -143,8 +143,10 @@ def initialized_arch() -> str | None:
 
 def serial_short_loops() -> bool:
     """Whether kernels run their short loops (copies, counts, a few tools) on one thread: on the
-    CPU a parallel task costs ~50 us of thread-pool wake-ups here (a futex round trip between the
-    two vCPUs is ~43 us), more than these loops take; a GPU runs them in parallel."""
+    CPU a parallel task costs ~50 us of thread-pool wake-ups here with Taichi's pool (a futex round
+    trip between the two vCPUs is ~43 us), more than these loops take (2-6 us for 5k particles);
+    with fluidsim's pool (`fluidsim.cpu_pool`) a task costs little, but these loops would gain
+    nothing either. A GPU runs them in parallel."""
     return _initialized_arch in (None, "cpu")
 
 
