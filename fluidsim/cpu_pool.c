@@ -40,7 +40,8 @@ static struct {
     _Atomic int sleepers;
     _Atomic int busy;          /* a job is running (a second caller runs its loop serially) */
     _Atomic long long calls;   /* statistics: every parallel_for call, */
-    _Atomic long long jobs;    /* those shared with the workers, */
+    _Atomic long long jobs;    /* those shared with the workers, their blocks, */
+    _Atomic long long blocks;
     _Atomic long long wakes;   /* and those that had to wake a sleeping worker */
     int workers;
     long spin_ns;
@@ -138,6 +139,7 @@ void fluidsim_parallel_for(void *taichi_pool, int splits, int desired_threads, v
         if (++waited > 4096) sched_yield(); else cpu_relax();
     }
     atomic_fetch_add_explicit(&pool.jobs, 1, memory_order_relaxed);
+    atomic_fetch_add_explicit(&pool.blocks, splits, memory_order_relaxed);
     atomic_store_explicit(&pool.busy, 0, memory_order_release);
 }
 
@@ -168,5 +170,6 @@ int fluidsim_pool_start(int workers, long spin_ns) {
 int fluidsim_pool_workers(void) { return pool.workers; }
 long long fluidsim_pool_calls(void) { return atomic_load(&pool.calls); }
 long long fluidsim_pool_jobs(void) { return atomic_load(&pool.jobs); }
+long long fluidsim_pool_blocks(void) { return atomic_load(&pool.blocks); }
 long long fluidsim_pool_wakes(void) { return atomic_load(&pool.wakes); }
 void *fluidsim_parallel_for_address(void) { return (void *)&fluidsim_parallel_for; }

@@ -42,7 +42,7 @@ CONTEXT_RUNTIME_OFFSET = 8
 RUNTIME_THREAD_POOL_OFFSET = 8280
 RUNTIME_PARALLEL_FOR_OFFSET = 8288
 DEFAULT_SPIN_US = 300
-PROBE_ITEMS = 4096   # several blocks of Taichi's CPU range-for (>= 512 items each)
+PROBE_ITEMS = 4096   # several blocks: Taichi's CPU range-for makes one per Taichi pool thread
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "cpu_pool.c")
 _active: dict | None = None
@@ -93,12 +93,13 @@ def taichi_pool():
 
 
 def stats() -> dict:
-    """Counters of the installed pool: parallel loops called, shared with workers, and those that
-    had to wake a sleeping worker (all zero without the pool)."""
+    """Counters of the installed pool: parallel loops called, those shared with workers and their
+    blocks (Taichi's tasks), and the loops that had to wake a sleeping worker (all zero without
+    the pool)."""
     if _lib is None:
-        return {"calls": 0, "jobs": 0, "wakes": 0}
+        return {"calls": 0, "jobs": 0, "blocks": 0, "wakes": 0}
     return {"calls": _lib.fluidsim_pool_calls(), "jobs": _lib.fluidsim_pool_jobs(),
-            "wakes": _lib.fluidsim_pool_wakes()}
+            "blocks": _lib.fluidsim_pool_blocks(), "wakes": _lib.fluidsim_pool_wakes()}
 
 
 def install(threads: int | None = None, spin_us: int | None = None) -> bool:
@@ -160,7 +161,7 @@ def _load_library():
     lib.fluidsim_parallel_for_address.restype = ctypes.c_void_p
     lib.fluidsim_pool_start.argtypes = [ctypes.c_int, ctypes.c_long]
     lib.fluidsim_pool_workers.restype = ctypes.c_int
-    for name in ("fluidsim_pool_calls", "fluidsim_pool_jobs", "fluidsim_pool_wakes"):
+    for name in ("fluidsim_pool_calls", "fluidsim_pool_jobs", "fluidsim_pool_blocks", "fluidsim_pool_wakes"):
         getattr(lib, name).restype = ctypes.c_longlong
     return lib
 
