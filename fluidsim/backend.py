@@ -88,9 +88,8 @@ class LineWrapper(TextWrapper):
 
 def cpu_threads() -> int:
     """Taichi's CPU thread-pool size: FLUIDSIM_CPU_THREADS if set, else 3 per logical core on
-    machines of up to 4 cores, else one per core (Taichi's default). Taichi's pool runs the parallel
-    loops only where fluidsim's (`fluidsim.cpu_pool`, one thread per core) is off; its size also
-    bounds the thread ids that fluidsim's pool hands out, and is never below fluidsim's.
+    machines of up to 4 cores, else one per core (Taichi's default). Used where fluidsim's pool
+    (`fluidsim.cpu_pool`) is off; with it, Taichi starts with `cpu_pool.taichi_threads()`.
 
     Why 3 per core on small machines: on the 2-vCPU machine this project is developed on, 6 pool
     threads beat 2 in 4 of 5 alternating runs of the 5k-particle bench scene (session 3: best env
@@ -125,14 +124,17 @@ def init_taichi(arch: str = "cpu") -> str:
     kwargs = dict(arch=_ARCHS[arch], default_fp=ti.f32, default_ip=ti.i32, offline_cache=True,
                   log_level=ti.WARN, random_seed=0,
                   kernel_profiler=os.environ.get("FLUIDSIM_KERNEL_PROFILER", "") == "1")
+    use_pool = False
     if arch == "cpu":
-        kwargs["cpu_max_num_threads"] = cpu_threads()
-        pool = cpu_pool.pool_kind()  # raises on a bad value before Taichi starts
+        use_pool = cpu_pool.pool_kind() == "fluidsim" and cpu_pool.prepare()
+        # With fluidsim's pool, Taichi's thread count only sets how many blocks a loop is cut into
+        # (see cpu_pool.BLOCKS_PER_THREAD); its own threads then stay idle.
+        kwargs["cpu_max_num_threads"] = cpu_pool.taichi_threads() if use_pool else cpu_threads()
     if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
         _memoize_taichi_frontend()
     ti.init(**kwargs)
     _initialized_arch = arch
-    if arch == "cpu" and pool == "fluidsim":
+    if use_pool:
         cpu_pool.install()
     return arch
 

@@ -42,12 +42,21 @@ CONTEXT_RUNTIME_OFFSET = 8
 RUNTIME_THREAD_POOL_OFFSET = 8280
 RUNTIME_PARALLEL_FOR_OFFSET = 8288
 DEFAULT_SPIN_US = 300
+BLOCKS_PER_THREAD = 6
+"""Blocks per parallel loop and pool thread. Taichi cuts a CPU range-for into as many blocks as its
+own pool has threads (its adaptive block size), so with this pool Taichi is started with
+BLOCKS_PER_THREAD x `pool_threads()` threads (idle ones: this pool runs the blocks). Claiming a
+block is cheap here, and more, smaller blocks leave less idle time at a loop's end: summed over a
+5k-particle substep's parallel loops, the loops' fastest times were 3.12-3.19 ms with 6 blocks per
+thread against 3.27-3.36 ms with 3 (Taichi's kernel profiler, alternating processes); fixed blocks
+of 128 or 256 particles, 3.37-3.43 ms."""
 PROBE_ITEMS = 4096   # several blocks: Taichi's CPU range-for makes one per Taichi pool thread
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "cpu_pool.c")
 _active: dict | None = None
 _lib = None
 _switch: dict = {}   # the runtime's parallel_for slot and the two values it can hold
+_loaded: dict = {}   # the library ("lib"), or why it is missing ("why")
 
 
 def pool_kind() -> str:
@@ -71,6 +80,11 @@ def spin_microseconds() -> int:
     if value < 0:
         raise ValueError(f"FLUIDSIM_CPU_POOL_SPIN_US must be >= 0, got {value}")
     return value
+
+
+def taichi_threads() -> int:
+    """The thread count to start Taichi with when this pool will run its loops."""
+    return BLOCKS_PER_THREAD * pool_threads()
 
 
 def active() -> dict | None:
@@ -102,20 +116,17 @@ def stats() -> dict:
             "blocks": _lib.fluidsim_pool_blocks(), "wakes": _lib.fluidsim_pool_wakes()}
 
 
-def install(threads: int | None = None, spin_us: int | None = None) -> bool:
-    """Run Taichi's CPU parallel loops on fluidsim's pool (after ti.init on the CPU; once per
-    process). Returns whether the pool is active; on failure warns and leaves Taichi's pool."""
+def install() -> bool:
+    """Run Taichi's CPU parallel loops on fluidsim's pool (after ti.init on the CPU with
+    `taichi_threads()` threads; once per process). Returns whether the pool is active; on failure
+    warns and leaves Taichi's pool."""
     global _active, _lib
     if _active is not None:
         return True
-    threads = pool_threads() if threads is None else int(threads)
-    spin_us = spin_microseconds() if spin_us is None else int(spin_us)
-    if not os.path.exists("/proc/self/mem"):
-        return _off("it needs Linux")
-    lib = _load_library()
-    if lib is None:
-        from . import native_build
-        return _off(f"cannot build cpu_pool.c ({native_build.last_error or 'no C compiler'})")
+    threads, spin_us = pool_threads(), spin_microseconds()
+    if not prepare():
+        return False
+    lib = _loaded["lib"]
     probe = _Probe()
     try:
         runtime = probe.find_runtime()
@@ -140,6 +151,23 @@ def install(threads: int | None = None, spin_us: int | None = None) -> bool:
     _lib = lib
     _active = {"workers": lib.fluidsim_pool_workers(), "spin_us": spin_us}
     _switch.update(slot=slot, taichi=old, fluidsim=slot.value)
+    return True
+
+
+def prepare() -> bool:
+    """Build (or find in the cache) and load the pool's library, before Taichi starts; warns and
+    returns False where that is not possible."""
+    if "lib" not in _loaded:
+        _loaded["lib"] = None
+        if not os.path.exists("/proc/self/mem"):
+            _loaded["why"] = "it needs Linux"
+        else:
+            _loaded["lib"] = _load_library()
+            if _loaded["lib"] is None:
+                from . import native_build
+                _loaded["why"] = f"cannot build cpu_pool.c ({native_build.last_error or 'no C compiler'})"
+    if _loaded["lib"] is None:
+        return _off(_loaded["why"])
     return True
 
 

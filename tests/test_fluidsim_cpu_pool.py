@@ -44,6 +44,12 @@ def test_pool_runs_every_block_once(world):
                 time.sleep(2 * cpu_pool.active()["spin_us"] * 1e-6 + 0.002)
     after = cpu_pool.stats()
     assert after["calls"] - before["calls"] >= 3 * 8 * 2
+    # Taichi cut the 100k loops into one block per Taichi thread (cpu_pool.BLOCKS_PER_THREAD)
+    big = np.zeros(100_000, np.int32)
+    last = cpu_pool.stats()
+    _fill(big, len(big), 0)
+    now = cpu_pool.stats()
+    assert (now["blocks"] - last["blocks"]) == 2 * cpu_pool.taichi_threads()
     if cpu_pool.active()["workers"] > 0:
         assert after["jobs"] > before["jobs"]
         assert after["wakes"] > before["wakes"]
