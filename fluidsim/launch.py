@@ -49,6 +49,7 @@ class FastKernel:
         except AttributeError:  # not Taichi 1.7's kernel objects
             self.name, arguments = getattr(bound_kernel, "__name__", "kernel"), []
             fast = _unavailable("Taichi's kernel objects are not the 1.7 ones") if fast else False
+        self._arity = len(arguments)
         for pos, arg in enumerate(arguments):
             ann = arg.annotation
             if isinstance(ann, ti.template):
@@ -67,6 +68,8 @@ class FastKernel:
         if not self.fast:
             self._bound(*args)
             return
+        if len(args) != self._arity:
+            raise TypeError(f"{self.name}: takes {self._arity} arguments, got {len(args)}")
         key = tuple(args[p] for p in self._templates)
         entry = self._compiled.get(key)
         if entry is None:

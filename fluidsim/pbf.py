@@ -78,7 +78,8 @@ class PBFSolver:
         self.lo = ti.Vector(list(cfg.domain_lo))
         self.hi = ti.Vector(list(cfg.domain_hi))
         self.capacity = n_max
-        # Runtime scalars (0-d fields): a new config changes values, never the compiled kernels.
+        # Runtime scalars (0-d fields): a new config changes values, not the compiled kernels (but
+        # for SimConfig.scorr_n, a compile-time exponent).
         self.k = {name: ti.field(ti.f32, shape=()) for name in self.CONSTANTS}
         self.configure(cfg)
         # The kernels of every substep, through the short launch path on the CPU (fluidsim.launch).
@@ -88,7 +89,7 @@ class PBFSolver:
         self._end_substep = FastKernel(self.end_substep, cpu)
         self._sort_particles = FastKernel(self.sort_particles, cpu)
 
-    CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "scorr_n", "clearance", "friction",
+    CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
                  "boundary_scale")
     """The runtime constants in `self.k` (0-d f32 fields), in the order `_write_constants` takes."""
@@ -110,7 +111,7 @@ class PBFSolver:
         d = cfg.derived()
         h = d.kernel_radius
         values = dict(h=h, rest_density=d.rest_density, epsilon=d.epsilon, scorr_k=d.scorr_strength,
-                      scorr_w_dq=d.scorr_w_dq, scorr_n=cfg.scorr_n, clearance=cfg.collision_distance,
+                      scorr_w_dq=d.scorr_w_dq, clearance=cfg.collision_distance,
                       friction=cfg.friction, restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
@@ -166,14 +167,15 @@ class PBFSolver:
                 grad_ball = (f * dr + df * r) * off / dist
                 grad += grad_ball
         lo, hi = self.lo, self.hi
-        for wall in range(6):  # the floor and the world box's walls (runtime loop: compact code)
-            a = wall // 2
-            lower = wall % 2 == 0
-            d = p[a] - lo[a] if lower else hi[a] - p[a]
-            if d < h:
-                r, dr = self.ghost_density(d)
-                rho += r
-                grad[a] += dr if lower else -dr
+        if ti.min((p - lo).min(), (hi - p).min()) < h:  # most particles are far from every wall
+            for wall in range(6):  # the floor and the world box's walls (runtime loop: compact code)
+                a = wall // 2
+                lower = wall % 2 == 0
+                d = p[a] - lo[a] if lower else hi[a] - p[a]
+                if d < h:
+                    r, dr = self.ghost_density(d)
+                    rho += r
+                    grad[a] += dr if lower else -dr
         return rho, grad, grad_ball
 
     # --- collisions ------------------------------------------------------------------------------
@@ -279,7 +281,7 @@ class PBFSolver:
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
 
     @ti.func
-    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32):
+    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template()):
         """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions;
         in the `last` iteration also `finalize` (it needs the particle's own position only, so it
         shares this loop instead of a parallel pass of its own: one thread-pool dispatch less).
@@ -289,7 +291,6 @@ class PBFSolver:
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
-        sn = ti.cast(self.k["scorr_n"][None], ti.i32)
         for i in range(n):
             pi = self.pred[src, i]
             lam_i = self.lam[i]
@@ -297,12 +298,14 @@ class PBFSolver:
             for s in range(self.grid.length(i)):
                 j = self.grid.ids[i, s]
                 w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
-                # s_corr = -k (W / W(dq))^n, the power by binary exponentiation without branches
+                # s_corr = -k (W / W(dq))^n, the power unrolled at compile time (n = 4: two products)
                 base = w * inv_w_dq
                 power = 1.0
                 for bit in ti.static(range(SCORR_N_BITS)):
-                    power *= ti.select((sn >> bit) & 1, base, 1.0)
-                    base *= base
+                    if ti.static((scorr_n >> bit) & 1):
+                        power *= base
+                    if ti.static(scorr_n >> (bit + 1)):
+                        base *= base
                 dp += (lam_i + self.lam[j] - sk * power) * g
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
@@ -436,9 +439,10 @@ class PBFSolver:
         self.grid.build_lists(self.pred, n, h)
 
     @ti.kernel
-    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32):
+    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template()):
+        """(`scorr_n`: s_corr's exponent, compiled in: a config with another one compiles its own.)"""
         self.compute_lambda(n, src)
-        self.apply_correction(n, src, last, dt)
+        self.apply_correction(n, src, last, dt, scorr_n)
 
     @ti.kernel
     def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template()):
@@ -459,6 +463,6 @@ class PBFSolver:
         self._begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
         src = 0
         for it in range(cfg.iterations):
-            self._iterate(n, src, int(it == cfg.iterations - 1), dt)
+            self._iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n)
             src = 1 - src
         self._end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)

@@ -212,9 +212,11 @@ def test_fast_launch_checks_its_arguments(world):
     _scripted_run(world, steps=1)  # every launcher has its compiled kernel
     s = world.solver
     with pytest.raises(TypeError, match="iterate: argument 1 must be an integer"):
-        s._iterate(world.num_particles, 0.5, 0, 0.005)
+        s._iterate(world.num_particles, 0.5, 0, 0.005, world.cfg.scorr_n)
     with pytest.raises(TypeError, match="iterate: argument 3 must be a number"):
-        s._iterate(world.num_particles, 0, 0, "0.005")
+        s._iterate(world.num_particles, 0, 0, "0.005", world.cfg.scorr_n)
+    with pytest.raises(TypeError, match="iterate: takes 5 arguments, got 4"):
+        s._iterate(world.num_particles, 0, 0, 0.005)
     poses = np.zeros((2, s.shapes.max_tools, 4, 4))
     with pytest.raises(TypeError, match="_upload_poses: argument 0 must be float32"):
         s.shapes._upload_poses_fast(poses)
