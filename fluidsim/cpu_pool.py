@@ -4,10 +4,11 @@ briefly before they sleep (`cpu_pool.c`).
 Why: Taichi's own pool wakes sleeping worker threads for every parallel loop and puts the caller to
 sleep until they finish: two thread wake-ups per loop, 40-80 us on a 2-vCPU VM, and a PBF substep
 has 12 parallel loops (192 per env step). With this pool a loop that follows another within the
-spin window starts at once; measured on the bench scene (`python -m tools.bench sim`, alternating
-processes): the fixed cost of an env step 15 -> 5-6.5 ms, 5k particles 1.06-1.18e6 -> 1.39-1.67e6
-particle-substeps/s. Results are bit-identical (tested): every block of a loop computes what it
-would on any thread.
+spin window starts at once; measured on the bench scene (`tools.bench_sim`, alternating processes):
+the fixed cost of an env step 12-21 -> 4.5-7 ms, 5k particles 0.96-1.23e6 -> 1.32-1.67e6
+particle-substeps/s; `python -m tools.bench sim` also times 5k on Taichi's pool in the same
+process (`taichi_pool()`): 1.2-2.1x slower. Results are bit-identical (tested): every block of a
+loop computes what it would on any thread.
 
 How: for every parallel loop, Taichi 1.7's LLVM runtime calls the function pointer
 `LLVMRuntime.parallel_for` (range, struct and mesh for alike). `install` builds `cpu_pool.c` with
