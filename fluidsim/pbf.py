@@ -32,6 +32,19 @@ SCORR_N_BITS = 4
 """s_corr exponents up to 2**SCORR_N_BITS - 1 (SimConfig checks it)."""
 
 
+@ti.func
+def static_power(base, n: ti.template()):
+    """base ** n for a compile-time integer 1 <= n < 2**SCORR_N_BITS, by binary exponentiation
+    unrolled at compile time (n = 4: two products)."""
+    power = 1.0
+    for bit in ti.static(range(SCORR_N_BITS)):
+        if ti.static((n >> bit) & 1):
+            power *= base
+        if ti.static(n >> (bit + 1)):
+            base *= base
+    return power
+
+
 @ti.data_oriented
 class PBFSolver:
     def __init__(self, cfg: SimConfig) -> None:
@@ -298,15 +311,8 @@ class PBFSolver:
             for s in range(self.grid.length(i)):
                 j = self.grid.ids[i, s]
                 w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
-                # s_corr = -k (W / W(dq))^n, the power unrolled at compile time (n = 4: two products)
-                base = w * inv_w_dq
-                power = 1.0
-                for bit in ti.static(range(SCORR_N_BITS)):
-                    if ti.static((scorr_n >> bit) & 1):
-                        power *= base
-                    if ti.static(scorr_n >> (bit + 1)):
-                        base *= base
-                dp += (lam_i + self.lam[j] - sk * power) * g
+                # s_corr = -k (W / W(dq))^n
+                dp += (lam_i + self.lam[j] - sk * static_power(w * inv_w_dq, scorr_n)) * g
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
             dp += lam_i * self.boundary_grad[i]
             if self.ball.active[None]:

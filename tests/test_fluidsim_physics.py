@@ -317,3 +317,23 @@ def test_padded_neighbour_lists_change_only_rounding(world):
     k = solver.sentinel
     assert solver.x[k][0] > 1e3 and solver.pred[0, k][0] > 1e3 and solver.pred[1, k][0] > 1e3
     assert solver.lam[k] == 0 and solver.v[k].norm() == 0 and solver.omega_norm[k] == 0
+
+
+@pytest.mark.parametrize("n", list(range(1, 16)))
+def test_scorr_power_unrolled_at_compile_time(world, n):
+    """s_corr's (W / W(dq))^n with n compiled in (pbf.static_power) equals base ** n for every
+    exponent SimConfig allows, within float32 rounding of n - 1 products (1e-6 relative per product)."""
+    import taichi as ti
+
+    from fluidsim.pbf import static_power
+
+    @ti.kernel
+    def power(base: ti.types.ndarray(dtype=ti.f32, ndim=1), out: ti.types.ndarray(dtype=ti.f32, ndim=1),
+              exponent: ti.template()):
+        for i in range(base.shape[0]):
+            out[i] = static_power(base[i], exponent)
+
+    base = np.linspace(0.0, 1.6, 33, dtype=np.float32)
+    out = np.zeros_like(base)
+    power(base, out, n)
+    np.testing.assert_allclose(out, base.astype(np.float64) ** n, rtol=1e-6 * n, atol=1e-30)
