@@ -365,10 +365,10 @@ class PBFSolver:
                 rel = self.v[j] - vi
                 # grad_{p_j} W_ij = -grad W(r_ij)
                 w -= cross(rel, g)
-                dv += rel * (wij / rho0)
+                dv += rel * wij
             self.omega[i] = w / rho0
             self.omega_norm[i] = length(self.omega[i])
-            self.v_new[i] = vi + c_visc * dv
+            self.v_new[i] = vi + (c_visc / rho0) * dv  # 1/rho0 once, not per pair
 
     @ti.func
     def viscosity_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
