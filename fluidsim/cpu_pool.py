@@ -96,8 +96,14 @@ def active() -> dict | None:
 @contextlib.contextmanager
 def taichi_pool():
     """Within the block Taichi's own pool runs the parallel loops (for comparisons in one process;
-    nothing changes where fluidsim's pool is not active). Not thread-safe: call between launches."""
+    nothing changes where fluidsim's pool is not active, or where Taichi's runtime is no longer
+    the one it was installed in, e.g. after ti.reset). Not thread-safe: call between launches."""
     if not _switch:
+        yield
+        return
+    with _Memory() as mem:
+        current = mem.u64(ctypes.addressof(_switch["slot"]))
+    if current != _switch["fluidsim"]:
         yield
         return
     _switch["slot"].value = _switch["taichi"]
