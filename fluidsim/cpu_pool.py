@@ -68,19 +68,25 @@ def pool_kind() -> str:
     return kind
 
 
+def _int_setting(name: str, default: int, minimum: int) -> int:
+    text = os.environ.get(name) or str(default)
+    try:
+        value = int(text)
+    except ValueError:
+        value = minimum - 1
+    if value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {text!r}")
+    return value
+
+
 def pool_threads() -> int:
     """Threads of fluidsim's pool, the caller included: FLUIDSIM_CPU_THREADS, else one per core."""
-    value = int(os.environ.get("FLUIDSIM_CPU_THREADS") or (os.cpu_count() or 1))
-    if value < 1:
-        raise ValueError(f"FLUIDSIM_CPU_THREADS must be a positive integer, got {value}")
-    return value
+    return _int_setting("FLUIDSIM_CPU_THREADS", os.cpu_count() or 1, 1)
 
 
 def spin_microseconds() -> int:
-    value = int(os.environ.get("FLUIDSIM_CPU_POOL_SPIN_US", DEFAULT_SPIN_US))
-    if value < 0:
-        raise ValueError(f"FLUIDSIM_CPU_POOL_SPIN_US must be >= 0, got {value}")
-    return value
+    """How long an idle worker spins before it sleeps: FLUIDSIM_CPU_POOL_SPIN_US, else 300."""
+    return _int_setting("FLUIDSIM_CPU_POOL_SPIN_US", DEFAULT_SPIN_US, 0)
 
 
 def taichi_threads() -> int:

@@ -77,6 +77,9 @@ def test_pool_settings_are_checked(monkeypatch):
     monkeypatch.setenv("FLUIDSIM_CPU_POOL_SPIN_US", "-1")
     with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL_SPIN_US"):
         cpu_pool.spin_microseconds()
+    monkeypatch.setenv("FLUIDSIM_CPU_POOL_SPIN_US", "fast")
+    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL_SPIN_US must be an integer >= 0, got 'fast'"):
+        cpu_pool.spin_microseconds()
     monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "0")
     with pytest.raises(ValueError, match="FLUIDSIM_CPU_THREADS"):
         cpu_pool.pool_threads()
