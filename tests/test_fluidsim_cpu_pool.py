@@ -70,19 +70,17 @@ def test_pool_results_match_taichi_pool(world):
         assert np.array_equal(u, v)
 
 
-def test_pool_settings_are_checked(monkeypatch):
-    monkeypatch.setenv("FLUIDSIM_CPU_POOL", "openmp")
-    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL"):
-        cpu_pool.pool_kind()
-    monkeypatch.setenv("FLUIDSIM_CPU_POOL_SPIN_US", "-1")
-    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL_SPIN_US"):
-        cpu_pool.spin_microseconds()
-    monkeypatch.setenv("FLUIDSIM_CPU_POOL_SPIN_US", "fast")
-    with pytest.raises(ValueError, match="FLUIDSIM_CPU_POOL_SPIN_US must be an integer >= 0, got 'fast'"):
-        cpu_pool.spin_microseconds()
-    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "0")
-    with pytest.raises(ValueError, match="FLUIDSIM_CPU_THREADS"):
-        cpu_pool.pool_threads()
+@pytest.mark.parametrize("name,value,read,message", [
+    ("FLUIDSIM_CPU_POOL", "openmp", "pool_kind", "FLUIDSIM_CPU_POOL must be 'fluidsim' or 'taichi', got 'openmp'"),
+    ("FLUIDSIM_CPU_POOL_SPIN_US", "-1", "spin_microseconds", "FLUIDSIM_CPU_POOL_SPIN_US must be an integer >= 0, got '-1'"),
+    ("FLUIDSIM_CPU_POOL_SPIN_US", "fast", "spin_microseconds", "FLUIDSIM_CPU_POOL_SPIN_US must be an integer >= 0, got 'fast'"),
+    ("FLUIDSIM_CPU_THREADS", "0", "pool_threads", "FLUIDSIM_CPU_THREADS must be an integer >= 1, got '0'"),
+])
+def test_pool_settings_are_checked(monkeypatch, name, value, read, message):
+    """A bad setting raises an error that names the variable and the value."""
+    monkeypatch.setenv(name, value)
+    with pytest.raises(ValueError, match=message):
+        getattr(cpu_pool, read)()
 
 
 def test_without_a_compiler_taichi_pool_runs_with_a_warning(tmp_path):
