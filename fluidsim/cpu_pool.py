@@ -43,6 +43,7 @@ CONTEXT_RUNTIME_OFFSET = 8
 RUNTIME_THREAD_POOL_OFFSET = 8280
 RUNTIME_PARALLEL_FOR_OFFSET = 8288
 DEFAULT_SPIN_US = 300
+MAX_WORKERS = 64     # MAX_WORKERS of cpu_pool.c: more cores than that run 64 workers
 BLOCKS_PER_THREAD = 6
 """Blocks per parallel loop and pool thread. Taichi cuts a CPU range-for into as many blocks as its
 own pool has threads (its adaptive block size), so with this pool Taichi is started with
@@ -152,7 +153,7 @@ def install() -> bool:
         writable = mem.writable(runtime + RUNTIME_PARALLEL_FOR_OFFSET)
     if old is None or not writable:
         return _off("Taichi's runtime struct is not writable")
-    status = lib.fluidsim_pool_start(max(threads - 1, 0), spin_us * 1000)
+    status = lib.fluidsim_pool_start(min(max(threads - 1, 0), MAX_WORKERS), spin_us * 1000)
     if status != 0:
         return _off(f"its workers did not start (status {status})")
     slot = ctypes.c_uint64.from_address(runtime + RUNTIME_PARALLEL_FOR_OFFSET)
