@@ -69,8 +69,10 @@ class SimConfig:
     """Capacity of each particle's neighbour list (FleX used 96); overflow raises. On the CPU keep it
     at most 96: the neighbour loops' vector code is tuned for list capacities below 128
     (`fluidsim.neighbors`; capacities are multiples of 32); more works, slower."""
-    cells_per_kernel_radius: int = 2
-    """Neighbour-grid cells per kernel radius: 2 checks (5/6)^3 ~ 58% of the candidates of 1."""
+    cells_per_kernel_radius: int = 1
+    """Neighbour-grid cells per kernel radius. 1: cells of side h, which the list build's groups of
+    one cell's particles suit best (`fluidsim.neighbors`); 2 checks fewer candidates per group,
+    (5/6)^3 ~ 58% of them, but in 25 shorter cell ranges instead of 9, and groups of ~1 particle."""
     max_tools: int = 4
     """Capacity of the kinematic tool table."""
     mesh_voxels: int = 72 ** 3

@@ -8,6 +8,16 @@ prefix-sum serially, scatter particle indices serially (so the order inside a ce
 order), then list each particle's neighbours within h in a fixed cell order. Lists longer than
 `max_neighbors` set an overflow flag that the World turns into an error.
 
+The lists are built for groups of up to `LANES` particles of one cell together: the group reads each
+candidate of the cells around its own once and tests it against all its particles at once (LLVM
+turns the lanes into one 8-wide vector), so the candidate loops, whose short variable trip counts
+cost more than their arithmetic, run once per group instead of once per particle. With cells of
+side h (the default; ~6 particles each at rest density) a group checks 27 cells; one particle alone
+with cells of h/2 would check 125 smaller ones, 94 candidates in 25 ranges: the group's way took
+half the time of the per-particle one at 5k particles (a microbenchmark of the build alone, one
+thread: 0.88 ms against 1.76 ms). Every particle's list holds the same neighbours in the same
+order whichever group it falls in: columns of cells in a fixed order, candidates in sorted order.
+
 Padding: each list is filled up to a multiple of `pad_width` entries with a sentinel particle (an
 index whose state the solver keeps far from everything, so every kernel term of it is exactly
 zero). On the CPU, LLVM's loop vectorizer turns the solver's neighbour loops into 8-wide vector
@@ -29,12 +39,16 @@ MAX_PAD_WIDTH = 32
 """Largest list padding accepted; list capacities are multiples of it."""
 CPU_PAD_WIDTH = 8
 """The CPU's list padding: LLVM's vector width for f32 (see the module docstring)."""
+LANES = 8
+"""Particles of one cell whose lists are built together (see the module docstring)."""
+FAR = 1e6
+"""Coordinate (m) of an unused lane's position: no particle is within h of it."""
 
 
 @ti.data_oriented
 class NeighborGrid:
     def __init__(self, max_particles: int, max_neighbors: int, domain_lo, domain_hi, kernel_radius: float,
-                 cells_per_h: int = 2, sentinel: int = -1):
+                 cells_per_h: int = 1, sentinel: int = -1):
         self.reach = int(cells_per_h)
         self.cell_size = float(kernel_radius) / self.reach
         self.lo = np.asarray(domain_lo, np.float32)
@@ -51,7 +65,9 @@ class NeighborGrid:
         self.sorted_ids = ti.field(ti.i32, shape=max_particles)
         self.sorted_pos = ti.Vector.field(3, ti.f32, shape=max_particles)  # positions in cell order
         self.count = ti.field(ti.i32, shape=max_particles)     # list length, padding included
-        self.ids = ti.field(ti.i32, shape=(max_particles, self.list_capacity))
+        # Row max_particles is scratch: the unused lanes of a group write there (never read).
+        self.scratch_row = max_particles
+        self.ids = ti.field(ti.i32, shape=(max_particles + 1, self.list_capacity))
         self.pad_width = ti.field(ti.i32, shape=())
         self.pad_width[None] = 1
         self.overflow = ti.field(ti.i32, shape=())
@@ -126,38 +142,65 @@ class NeighborGrid:
             self.sorted_ids[slot] = i
             self.sorted_pos[slot] = pos[0, i]
             self.cell_count[cell] += 1
+        self.list_cell_groups(pos, n, h)
+
+    @ti.func
+    def list_cell_groups(self, pos: ti.template(), n, h):
+        """Each particle's neighbours within h, for groups of up to LANES particles of one cell at a
+        time (see the module docstring). A loop over the sorted slots, so each thread gets an equal
+        share of particles; the first slot of each group does the group's work."""
         last = self.list_capacity - 1
-        for i in range(n):
-            # Values from outside this loop are read from memory where used, and the stores below
-            # keep LLVM from hoisting those reads out of the candidate loop: local copies.
-            h2 = h * h
+        for t in range(n):
             box_lo = self.box_lo[None]
-            box_ext = self.box_hi[None] - box_lo + 1
-            p = pos[0, i]
-            c0 = self.cell_coord(p) - box_lo
-            z_lo, z_hi = ti.max(c0[2] - self.reach, 0), ti.min(c0[2] + self.reach, box_ext[2] - 1)
-            k = 0
-            # Cells along z are consecutive in the sorted order: contiguous ranges in a fixed order.
-            width = 2 * self.reach + 1
-            for column in range(width * width):
-                cx = c0[0] + column // width - self.reach
-                cy = c0[1] + column % width - self.reach
-                if 0 <= cx < box_ext[0] and 0 <= cy < box_ext[1]:
-                    row = (cx * box_ext[1] + cy) * box_ext[2]
-                    for s in range(self.cell_start[row + z_lo], self.cell_start[row + z_hi + 1]):
-                        # Branch-free append (1.5x faster than a branch that mispredicts): every
-                        # candidate is written, the cursor advances only for a neighbour. Past the
-                        # capacity it writes the last slot again; the overflow flag reports that.
-                        j = self.sorted_ids[s]
-                        self.ids[i, ti.min(k, last)] = j
-                        r = p - self.sorted_pos[s]
-                        k += ti.select((r[0] * r[0] + r[1] * r[1] + r[2] * r[2] < h2) & (j != i), 1, 0)
-            if k > self.max_neighbors:
-                self.overflow[None] = 1
-            ti.atomic_max(self.max_seen[None], k)
-            real = ti.min(k, self.max_neighbors)
-            pad = self.pad_width[None]
-            padded = (real + pad - 1) // pad * pad
-            for s in range(real, padded):
-                self.ids[i, s] = self.sentinel
-            self.count[i] = padded
+            ext = self.box_hi[None] - box_lo + 1
+            cell = self.cell_of[self.sorted_ids[t]]
+            first = self.cell_start[cell]
+            if (t - first) % LANES == 0:
+                end = ti.min(self.cell_start[cell + 1], t + LANES)
+                # The group's particles, one per lane; unused lanes take the scratch row and a
+                # position far from everything (they find nothing and their writes are never read).
+                lane_id = ti.Vector([self.scratch_row] * LANES)
+                lane_k = ti.Vector([0] * LANES)
+                px, py, pz = ti.Vector([FAR] * LANES), ti.Vector([FAR] * LANES), ti.Vector([FAR] * LANES)
+                for u in ti.static(range(LANES)):
+                    if t + u < end:
+                        lane_id[u] = self.sorted_ids[t + u]
+                        q = self.sorted_pos[t + u]
+                        px[u], py[u], pz[u] = q[0], q[1], q[2]
+                h2 = h * h
+                cz = cell % ext[2]
+                cy = (cell // ext[2]) % ext[1]
+                cx = cell // (ext[2] * ext[1])
+                z_lo, z_hi = ti.max(cz - self.reach, 0), ti.min(cz + self.reach, ext[2] - 1)
+                width = 2 * self.reach + 1
+                # Cells along z are consecutive in the sorted order: contiguous ranges in a fixed order.
+                for column in range(width * width):
+                    ox = cx + column // width - self.reach
+                    oy = cy + column % width - self.reach
+                    if 0 <= ox < ext[0] and 0 <= oy < ext[1]:
+                        row = (ox * ext[1] + oy) * ext[2]
+                        for s in range(self.cell_start[row + z_lo], self.cell_start[row + z_hi + 1]):
+                            j = self.sorted_ids[s]
+                            q = self.sorted_pos[s]
+                            for u in ti.static(range(LANES)):
+                                # Branch-free append: every candidate is written, a lane's cursor
+                                # advances only for a neighbour. Past the capacity it writes the last
+                                # slot again; the overflow flag reports that.
+                                self.ids[lane_id[u], ti.min(lane_k[u], last)] = j
+                                dx, dy, dz = px[u] - q[0], py[u] - q[1], pz[u] - q[2]
+                                near = (dx * dx + dy * dy + dz * dz < h2) & (j != lane_id[u])
+                                lane_k[u] += ti.select(near, 1, 0)
+                most = 0
+                pad = self.pad_width[None]
+                for u in ti.static(range(LANES)):
+                    if t + u < end:
+                        i, k = lane_id[u], lane_k[u]
+                        most = ti.max(most, k)
+                        real = ti.min(k, self.max_neighbors)
+                        padded = (real + pad - 1) // pad * pad
+                        for s in range(real, padded):
+                            self.ids[i, s] = self.sentinel
+                        self.count[i] = padded
+                if most > self.max_neighbors:
+                    self.overflow[None] = 1
+                ti.atomic_max(self.max_seen[None], most)
