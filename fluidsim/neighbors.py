@@ -35,8 +35,10 @@ import taichi as ti
 
 from .backend import serial_short_loops
 
-MAX_PAD_WIDTH = 32
-"""Largest list padding accepted; list capacities are multiples of it."""
+MAX_PAD_WIDTH = 8
+"""Largest list padding accepted."""
+LIST_CAPACITY_STEP = 32
+"""List capacities are multiples of it (max_neighbors rounded up)."""
 CPU_PAD_WIDTH = 8
 """The CPU's list padding: LLVM's vector width for f32 (see the module docstring)."""
 LANES = 8
@@ -56,7 +58,7 @@ class NeighborGrid:
         self.num_cells = int(np.prod(self.dims))
         self.max_neighbors = max_neighbors
         # list capacity: max_neighbors rounded up so a padded list always fits
-        self.list_capacity = -(-max_neighbors // MAX_PAD_WIDTH) * MAX_PAD_WIDTH
+        self.list_capacity = -(-max_neighbors // LIST_CAPACITY_STEP) * LIST_CAPACITY_STEP
         self.sentinel = int(sentinel)
         self.serial_short = serial_short_loops()
         self.cell_of = ti.field(ti.i32, shape=max_particles)
@@ -79,7 +81,7 @@ class NeighborGrid:
 
     def set_pad_width(self, width: int) -> None:
         """Pad every list to a multiple of `width` (1: no padding) with the sentinel index."""
-        if width not in (1, 2, 4, 8, 16, 32) or (width > 1 and self.sentinel < 0):
+        if width not in (1, 2, 4, 8) or (width > 1 and self.sentinel < 0):
             raise ValueError(f"pad width must be a power of two <= {MAX_PAD_WIDTH} with a sentinel, got {width}")
         self.pad_width[None] = width
 
@@ -198,8 +200,12 @@ class NeighborGrid:
                         most = ti.max(most, k)
                         real = ti.min(k, self.max_neighbors)
                         padded = (real + pad - 1) // pad * pad
-                        for s in range(real, padded):
-                            self.ids[i, s] = self.sentinel
+                        # Padding by at most MAX_PAD_WIDTH - 1 stores, branch-free: those past the
+                        # padded length go to the scratch row. (Not a loop: LLVM vectorises a loop,
+                        # LANES copies of it made the kernel twice as long to load, measured.)
+                        for q in ti.static(range(MAX_PAD_WIDTH - 1)):
+                            keep = real + q < padded
+                            self.ids[ti.select(keep, i, self.scratch_row), ti.min(real + q, last)] = self.sentinel
                         self.count[i] = padded
                 if most > self.max_neighbors:
                     self.overflow[None] = 1
