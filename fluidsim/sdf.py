@@ -91,6 +91,8 @@ class ShapeTable:
         self.max_tools = max_tools
         self.mesh_voxels = mesh_voxels
         self._upload_poses_fast = FastKernel(self._upload_poses, initialized_arch() == "cpu")  # per substep
+        # The poses' upload buffer, identity in the unused slots, reused every substep.
+        self._pose_buffer = np.tile(np.eye(4, dtype=np.float32), (2, max_tools, 1, 1))
         self.count = ti.field(ti.i32, shape=())
         self.kind = ti.field(ti.i32, shape=max_tools)
         self.prm = ti.Vector.field(8, ti.f32, shape=max_tools)
@@ -148,10 +150,10 @@ class ShapeTable:
 
     def set_poses(self, poses_prev: np.ndarray, poses_cur: np.ndarray) -> None:
         """Poses (K, 4, 4) at the start and end of the coming substep, K = number of tools."""
-        both = np.zeros((2, self.max_tools, 4, 4), np.float32)
-        both[:] = np.eye(4, dtype=np.float32)
+        both = self._pose_buffer
         k = len(poses_cur)
         both[0, :k], both[1, :k] = poses_prev, poses_cur
+        both[:, k:] = np.eye(4, dtype=np.float32)
         self._upload_poses_fast(both)
 
     @ti.kernel

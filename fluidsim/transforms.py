@@ -5,30 +5,42 @@ A delta (t, r) about a pivot p moves a point q to exp(r) (q - p) + p + t (world 
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 
 def rotvec_to_matrix(rotvec) -> np.ndarray:
-    """Rodrigues' formula: (3,) rotation vector -> (3, 3) rotation matrix."""
-    r = np.asarray(rotvec, dtype=np.float64).reshape(3)
-    angle = float(np.linalg.norm(r))
+    """Rodrigues' formula: (3,) rotation vector -> (3, 3) rotation matrix.
+
+    In Python floats, one array built at the end: this runs several times per inner step for every
+    tool, and numpy's per-call cost on 3x3 arrays (~1 us each) would dominate it."""
+    x, y, z = (float(v) for v in np.asarray(rotvec, dtype=np.float64).reshape(3))
+    angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
-        k = np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
-        return np.eye(3) + k
-    axis = r / angle
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+        return np.array([[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]])
+    x, y, z = x / angle, y / angle, z / angle
+    s, c = math.sin(angle), math.cos(angle)
+    t = 1.0 - c
+    # R = c I + s [a]x + (1 - c) a a^T
+    return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+                     [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+                     [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])
 
 
 def matrix_to_rotvec(rotation) -> np.ndarray:
     """(3, 3) rotation matrix -> (3,) rotation vector, stable near 0 and pi."""
     m = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
-    cos = np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)
-    angle = float(np.arccos(cos))
-    vee = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = m.tolist()
+    cos = min(1.0, max(-1.0, (m00 + m11 + m22 - 1.0) / 2.0))
+    angle = math.acos(cos)
+    vee = np.array([m21 - m12, m02 - m20, m10 - m01])
     if angle < 1e-6:
         return 0.5 * vee
-    if np.pi - angle < 1e-4:
+    if math.pi - angle < 1e-4:
         # Near pi: axis from the symmetric part, sign from the antisymmetric part.
         b = (m + np.eye(3)) / 2.0
         axis = np.sqrt(np.clip(np.diag(b), 0.0, None))
@@ -38,7 +50,7 @@ def matrix_to_rotvec(rotation) -> np.ndarray:
         if np.dot(axis, vee) < 0:
             axis = -axis
         return axis * angle
-    return vee * (angle / (2.0 * np.sin(angle)))
+    return vee * (angle / (2.0 * math.sin(angle)))
 
 
 def make_pose(rotation=None, position=None) -> np.ndarray:
@@ -53,16 +65,19 @@ def make_pose(rotation=None, position=None) -> np.ndarray:
 
 
 def check_pose(pose, what: str = "pose") -> np.ndarray:
-    """Validate a 4x4 rigid pose (finite, orthonormal rotation, det +1); return it as float64."""
+    """Validate a 4x4 rigid pose (finite, orthonormal rotation, det +1); return it as float64.
+
+    The tolerances are np.allclose's (|a - b| <= atol + 1e-5 |b|), written out: allclose itself
+    costs ~35 us per call, and a pose is checked every inner step."""
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (4, 4):
         raise ValueError(f"{what} must be a 4x4 matrix, got shape {p.shape}")
-    if not np.all(np.isfinite(p)):
+    if not np.isfinite(p).all():
         raise ValueError(f"{what} contains NaN or infinite values")
     rot = p[:3, :3]
-    if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4) or np.linalg.det(rot) < 0:
+    if not (np.abs(rot @ rot.T - _EYE3) <= 1e-4 + 1e-5 * _EYE3).all() or np.linalg.det(rot) < 0:
         raise ValueError(f"{what} has a rotation block that is not a proper rotation")
-    if not np.allclose(p[3], [0, 0, 0, 1]):
+    if not (np.abs(p[3] - _LAST_ROW) <= 1e-8 + 1e-5 * _LAST_ROW).all():
         raise ValueError(f"{what} last row must be [0, 0, 0, 1]")
     return p
 

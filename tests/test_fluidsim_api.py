@@ -5,6 +5,7 @@ import resource
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from fluidsim import Box, BoxContainer, MeshSDF, SimConfig, Sphere, World, make_pose
 from fluidsim.backend import compiled_kernel_count
@@ -93,6 +94,8 @@ def test_rotation_helpers_round_trip(rng):
         axis = rng.normal(size=3)
         r = axis / np.linalg.norm(axis) * angle
         assert np.allclose(matrix_to_rotvec(rotvec_to_matrix(r)), r, atol=1e-6)
+        # and against an independent implementation (a round trip alone would pass a transposed pair)
+        assert np.allclose(rotvec_to_matrix(r), Rotation.from_rotvec(r).as_matrix(), atol=1e-12)
     pose = make_pose(rng.normal(size=3) * 0.5, rng.normal(size=3))
     delta = np.array([0.01, -0.02, 0.005, 0.01, 0.02, -0.015])
     pivot = np.array([0.0, 0.1, 0.0])
