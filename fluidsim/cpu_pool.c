@@ -5,11 +5,15 @@
    too, and idle workers spin for a while before they sleep on a futex, so a loop that follows
    another within the spin window starts without any thread wake-up.
 
-   Tasks are claimed from one 64-bit ticket: (job generation << 32) | next block. A claim is a
-   compare-and-swap that only succeeds while the ticket still names the claimer's job, so a worker
-   that arrives late never takes a block of a later job. The caller returns when every block of its
-   job has finished (`done`), whoever ran it: a descheduled worker holds a loop up by at most the
-   block it is running, never by blocks it has not claimed.
+   Each thread has a home share of every loop's blocks (thread r: the r-th of T equal runs), so
+   that the same particles go to the same core loop after loop and their data stays in that core's
+   cache; a thread that has finished its share takes blocks from the others' (in thread order), so
+   a late or descheduled thread holds a loop up by at most the block it is running. Every share is
+   one 64-bit ticket, (job generation << 32) | (next block << 16) | (end of the share), claimed by
+   compare-and-swap; a claim only succeeds while the ticket still names the claimer's job, so a
+   worker that arrives late never takes a block of a later job (nor, with the end in the same word,
+   reads the end of another job's share). Loops of more than 65535 blocks run on the caller alone. The caller returns when every block of its job has finished
+   (`done`), whoever ran it.
 
    Which thread runs a block does not change results: Taichi gives each block its own thread-local
    scratch (prologue/epilogue per block), and the blocks of one loop write what they would write on
@@ -30,12 +34,20 @@
 
 typedef void (*task_fn)(void *context, int thread_id, int block);
 
+#define MAX_SPLITS 65535
+
+/* One thread's share of the current job, alone on its cache line. */
+typedef struct {
+    _Atomic uint64_t ticket;   /* (generation << 32) | (next unclaimed block << 16) | end of the share */
+    char pad[64 - sizeof(uint64_t)];
+} share_t;
+
 static struct {
-    _Atomic uint64_t ticket;   /* (generation << 32) | next unclaimed block */
+    share_t share[MAX_WORKERS + 1];
+    _Atomic uint32_t generation;   /* the current job's, published after its shares */
     _Atomic int done;          /* blocks of the current job finished */
     _Atomic(task_fn) fn;
     _Atomic(void *) context;
-    _Atomic int splits;
     _Atomic int wake_seq;      /* futex word: bumped by every job */
     _Atomic int sleepers;
     _Atomic int busy;          /* a job is running (a second caller runs its loop serially) */
@@ -56,29 +68,35 @@ static long long now_ns(void) {
     return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
 }
 
-/* Run blocks of job `gen` until none is left; returns when this thread finds no block to claim. */
+/* Claim and run blocks of job `gen` from share `r` until it has none left. */
+static void run_share(uint32_t gen, int r, int thread_id, task_fn fn, void *context) {
+    _Atomic uint64_t *ticket = &pool.share[r].ticket;
+    uint64_t t = atomic_load_explicit(ticket, memory_order_acquire);
+    for (;;) {
+        uint32_t next = (uint32_t)(t >> 16) & 0xFFFF, end = (uint32_t)t & 0xFFFF;
+        if ((uint32_t)(t >> 32) != gen || next >= end) return;
+        if (!atomic_compare_exchange_weak_explicit(ticket, &t, t + (1u << 16), memory_order_acq_rel,
+                                                   memory_order_acquire))
+            continue; /* t now holds the current ticket */
+        fn(context, thread_id, (int)next);
+        atomic_fetch_add_explicit(&pool.done, 1, memory_order_release);
+        t = atomic_load_explicit(ticket, memory_order_acquire);
+    }
+}
+
+/* Run blocks of job `gen`: this thread's own share first, then what is left of the others'. */
 static void run_blocks(uint32_t gen, int thread_id) {
     task_fn fn = atomic_load_explicit(&pool.fn, memory_order_relaxed);
     void *context = atomic_load_explicit(&pool.context, memory_order_relaxed);
-    uint32_t splits = (uint32_t)atomic_load_explicit(&pool.splits, memory_order_relaxed);
-    uint64_t t = atomic_load_explicit(&pool.ticket, memory_order_acquire);
-    for (;;) {
-        if ((uint32_t)(t >> 32) != gen || (uint32_t)t >= splits) return;
-        if (!atomic_compare_exchange_weak_explicit(&pool.ticket, &t, t + 1, memory_order_acq_rel,
-                                                   memory_order_acquire))
-            continue; /* t now holds the current ticket */
-        fn(context, thread_id, (int)(uint32_t)t);
-        atomic_fetch_add_explicit(&pool.done, 1, memory_order_release);
-        t = atomic_load_explicit(&pool.ticket, memory_order_acquire);
-    }
+    int threads = pool.workers + 1;
+    for (int k = 0; k < threads; k++) run_share(gen, (thread_id + k) % threads, thread_id, fn, context);
 }
 
 static void *worker_main(void *arg) {
     int thread_id = (int)(intptr_t)arg;
     uint32_t seen = 0;
     for (;;) {
-        uint64_t t = atomic_load_explicit(&pool.ticket, memory_order_acquire);
-        uint32_t gen = (uint32_t)(t >> 32);
+        uint32_t gen = atomic_load_explicit(&pool.generation, memory_order_acquire);
         if (gen != seen) {
             seen = gen;
             run_blocks(gen, thread_id);
@@ -89,7 +107,7 @@ static void *worker_main(void *arg) {
         int idle = 1;
         while (idle) {
             for (int k = 0; k < 64; k++) {
-                if ((uint32_t)(atomic_load_explicit(&pool.ticket, memory_order_acquire) >> 32) != seen) {
+                if (atomic_load_explicit(&pool.generation, memory_order_acquire) != seen) {
                     idle = 0;
                     break;
                 }
@@ -98,7 +116,7 @@ static void *worker_main(void *arg) {
             if (idle && now_ns() - start > pool.spin_ns) {
                 int seq = atomic_load(&pool.wake_seq);
                 atomic_fetch_add(&pool.sleepers, 1);
-                if ((uint32_t)(atomic_load(&pool.ticket) >> 32) == seen)
+                if (atomic_load(&pool.generation) == seen)
                     syscall(SYS_futex, &pool.wake_seq, FUTEX_WAIT_PRIVATE, seq, NULL, NULL, 0);
                 atomic_fetch_sub(&pool.sleepers, 1);
                 idle = 0;
@@ -114,18 +132,24 @@ void fluidsim_parallel_for(void *taichi_pool, int splits, int desired_threads, v
     (void)desired_threads;
     atomic_fetch_add_explicit(&pool.calls, 1, memory_order_relaxed);
     int expected = 0;
-    if (splits <= 1 || pool.workers == 0 ||
+    if (splits <= 1 || splits > MAX_SPLITS || pool.workers == 0 ||
         !atomic_compare_exchange_strong(&pool.busy, &expected, 1)) {
         for (int k = 0; k < splits; k++) fn(context, 0, k);
         return;
     }
-    uint32_t gen = (uint32_t)(atomic_load_explicit(&pool.ticket, memory_order_relaxed) >> 32) + 1;
+    uint32_t gen = atomic_load_explicit(&pool.generation, memory_order_relaxed) + 1;
     if (gen == 0) gen = 1; /* generation 0 means "no job yet" to a new worker */
     atomic_store_explicit(&pool.done, 0, memory_order_relaxed);
     atomic_store_explicit(&pool.fn, fn, memory_order_relaxed);
     atomic_store_explicit(&pool.context, context, memory_order_relaxed);
-    atomic_store_explicit(&pool.splits, splits, memory_order_relaxed);
-    atomic_store_explicit(&pool.ticket, (uint64_t)gen << 32, memory_order_seq_cst);
+    int threads = pool.workers + 1;
+    for (int r = 0; r < threads; r++) {
+        uint64_t begin = (uint64_t)((long long)splits * r / threads);
+        uint64_t end = (uint64_t)((long long)splits * (r + 1) / threads);
+        atomic_store_explicit(&pool.share[r].ticket, ((uint64_t)gen << 32) | (begin << 16) | end,
+                              memory_order_release);
+    }
+    atomic_store_explicit(&pool.generation, gen, memory_order_seq_cst);
     atomic_fetch_add(&pool.wake_seq, 1);
     if (atomic_load(&pool.sleepers) > 0) {
         syscall(SYS_futex, &pool.wake_seq, FUTEX_WAKE_PRIVATE, INT_MAX, NULL, NULL, 0);

@@ -10,6 +10,11 @@ particle-substeps/s; `python -m tools.bench sim` also times 5k on Taichi's pool 
 process (`taichi_pool()`): 1.2-2.1x slower. Results are bit-identical (tested): every block of a
 loop computes what it would on any thread.
 
+Each thread first runs its own share of a loop's blocks (the same share every loop, so a core
+keeps working on the particles whose data its cache holds), then helps with the others'. Against
+all threads taking blocks from one shared run: 2-6% less time per inner step at 5k (same process,
+alternating every 4 inner steps, median ratio of 0.941-0.980 over 3 runs of 400 steps).
+
 How: for every parallel loop, Taichi 1.7's LLVM runtime calls the function pointer
 `LLVMRuntime.parallel_for` (range, struct and mesh for alike). `install` builds `cpu_pool.c` with
 the system C compiler (once, cached: `fluidsim.native_build`), finds this process's LLVMRuntime
