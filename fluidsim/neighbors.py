@@ -193,20 +193,23 @@ class NeighborGrid:
                                 near = (dx * dx + dy * dy + dz * dz < h2) & (j != lane_id[u])
                                 lane_k[u] += ti.select(near, 1, 0)
                 most = 0
-                pad = self.pad_width[None]
                 for u in ti.static(range(LANES)):
                     if t + u < end:
-                        i, k = lane_id[u], lane_k[u]
-                        most = ti.max(most, k)
-                        real = ti.min(k, self.max_neighbors)
-                        padded = (real + pad - 1) // pad * pad
-                        # Padding by at most MAX_PAD_WIDTH - 1 stores, branch-free: those past the
-                        # padded length go to the scratch row. (Not a loop: LLVM vectorises a loop,
-                        # LANES copies of it made the kernel twice as long to load, measured.)
-                        for q in ti.static(range(MAX_PAD_WIDTH - 1)):
-                            keep = real + q < padded
-                            self.ids[ti.select(keep, i, self.scratch_row), ti.min(real + q, last)] = self.sentinel
-                        self.count[i] = padded
+                        most = ti.max(most, lane_k[u])
+                        self.count[lane_id[u]] = ti.min(lane_k[u], self.max_neighbors)
+                # Padding in runtime loops over the group, reading the counts back: one copy of its
+                # code (LANES copies took Taichi's compiler seconds more, measured). At most
+                # MAX_PAD_WIDTH - 1 stores, branch-free: those past the padded length go to the
+                # scratch row (a loop to the padded length is vectorised by LLVM: more code to load).
+                pad = self.pad_width[None]
+                for u in range(end - t):
+                    i = self.sorted_ids[t + u]
+                    real = self.count[i]
+                    padded = (real + pad - 1) // pad * pad
+                    for q in range(MAX_PAD_WIDTH - 1):
+                        keep = real + q < padded
+                        self.ids[ti.select(keep, i, self.scratch_row), ti.min(real + q, last)] = self.sentinel
+                    self.count[i] = padded
                 if most > self.max_neighbors:
                     self.overflow[None] = 1
                 ti.atomic_max(self.max_seen[None], most)
