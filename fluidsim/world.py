@@ -155,12 +155,14 @@ class World:
             s.sort_storage(self.num_particles)  # the last neighbour build's cell order
         start = [p.copy() for p in self._poses]
         # each tool's motion about its pivot over the step, applied a fraction per substep
-        # (`interpolate_pose`, with the delta computed once)
-        deltas = [delta_between(a, b, shape.pivot_local) for a, b, shape in zip(start, self._targets, self.tools)]
+        # (`interpolate_pose`, with the delta computed once); a tool that stays put keeps its pose
+        deltas = [None if np.array_equal(a, b) else delta_between(a, b, shape.pivot_local)
+                  for a, b, shape in zip(start, self._targets, self.tools)]
         prev = start
         for k in range(n_sub):
             alpha = (k + 1) / n_sub
-            cur = [apply_delta(a, shape.pivot_local, alpha * d) for a, d, shape in zip(start, deltas, self.tools)]
+            cur = [a if d is None else apply_delta(a, shape.pivot_local, alpha * d)
+                   for a, d, shape in zip(start, deltas, self.tools)]
             self._upload_poses(prev, cur)
             s.substep(self.num_particles, cfg)
             prev = cur
