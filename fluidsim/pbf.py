@@ -101,6 +101,9 @@ class PBFSolver:
         self._iterate = FastKernel(self.iterate, cpu)
         self._end_substep = FastKernel(self.end_substep, cpu)
         self._sort_particles = FastKernel(self.sort_particles, cpu)
+        # One attribute for `substep`: every attribute read on a data-oriented object goes through
+        # Taichi's __getattribute__ (~1.5 us each here).
+        self._substep_kernels = (self._begin_substep, self._iterate, self._end_substep)
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
@@ -466,9 +469,10 @@ class PBFSolver:
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
         dt = cfg.substep_dt
-        self._begin_substep(n, dt, *cfg.gravity, cfg.kernel_radius)
+        begin, iterate, end = self._substep_kernels
+        begin(n, dt, *cfg.gravity, cfg.kernel_radius)
         src = 0
         for it in range(cfg.iterations):
-            self._iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n)
+            iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n)
             src = 1 - src
-        self._end_substep(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)
+        end(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)
