@@ -12,8 +12,8 @@
    one 64-bit ticket, (job generation << 32) | (next block << 16) | (end of the share), claimed by
    compare-and-swap; a claim only succeeds while the ticket still names the claimer's job, so a
    worker that arrives late never takes a block of a later job (nor, with the end in the same word,
-   reads the end of another job's share). Loops of more than 65535 blocks run on the caller alone. The caller returns when every block of its job has finished
-   (`done`), whoever ran it.
+   reads the end of another job's share). Loops of more than 65535 blocks run on the caller alone.
+   The caller returns when every block of its job has finished (`done`), whoever ran it.
 
    Which thread runs a block does not change results: Taichi gives each block its own thread-local
    scratch (prologue/epilogue per block), and the blocks of one loop write what they would write on

@@ -144,10 +144,10 @@ class NeighborGrid:
             self.sorted_ids[slot] = i
             self.sorted_pos[slot] = pos[0, i]
             self.cell_count[cell] += 1
-        self.list_cell_groups(pos, n, h)
+        self.list_cell_groups(n, h)
 
     @ti.func
-    def list_cell_groups(self, pos: ti.template(), n, h):
+    def list_cell_groups(self, n, h):
         """Each particle's neighbours within h, for groups of up to LANES particles of one cell at a
         time (see the module docstring). A loop over the sorted slots, so each thread gets an equal
         share of particles; the first slot of each group does the group's work."""

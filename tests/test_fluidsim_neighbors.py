@@ -69,7 +69,8 @@ def test_lists_hold_exactly_the_particles_within_h(rng):
         listed = set(real.tolist())
         sure = set(np.flatnonzero(dist[i] < H * (1 - 1e-4)).tolist())
         possible = set(np.flatnonzero(dist[i] < H * (1 + 1e-4)).tolist())
-        assert sure <= listed <= possible, f"particle {i}: missing {sorted(sure - listed)}, extra {sorted(listed - possible)}"
+        assert sure <= listed <= possible, \
+            f"particle {i}: missing {sorted(sure - listed)}, extra {sorted(listed - possible)}"
         assert counts[i] - len(real) < 8
         longest = max(longest, len(real))
     assert longest > 2 * LANES  # the dense cluster was really listed (groups of several rounds)
@@ -101,7 +102,8 @@ def test_lists_do_not_depend_on_storage_order_or_cell_size(rng):
 def test_overflow_is_flagged_not_dropped():
     """More neighbours than max_neighbors sets the overflow flag and max_seen reports the true count
     (the World turns the flag into an error); the list itself keeps its capacity."""
-    cluster = np.full((40, 3), 0.3, np.float32) + np.linspace(0, 0.5 * H, 40, dtype=np.float32)[:, None] * (1, 0, 0)
+    line = np.linspace(0, 0.5 * H, 40, dtype=np.float32)[:, None] * np.float32([1, 0, 0])
+    cluster = np.full((40, 3), 0.3, np.float32) + line
     grid, pos = grid_and_positions(cluster, max_neighbors=32)
     grid.build(pos, len(cluster), H)
     assert grid.overflow[None] == 1
