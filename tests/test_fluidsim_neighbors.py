@@ -39,10 +39,18 @@ def clustered_cloud(rng):
     axes = [np.arange(k) * s for k in (14, 10, 14)]
     block = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) + (0.0, 0.05, 0.0)
     block += rng.uniform(-0.3 * s, 0.3 * s, block.shape)
-    dense = [c + rng.uniform(-0.45 * H, 0.45 * H, (m, 3)) for c, m in
-             (((0.5, 0.5, 0.3), 3 * LANES), ((0.62, 0.2, -0.4), LANES + 1), ((0.3, 0.9, 0.1), 2))]
-    corner = np.array([-0.6, 0.0, -0.6]) + rng.uniform(0.0, 0.4 * H, (12, 3))
+    lo = np.array(SimConfig().domain_lo)
+    dense = []
+    for centre, m in (((0.5, 0.5, 0.3), 3 * LANES), ((0.62, 0.2, -0.4), LANES + 1), ((0.3, 0.9, 0.1), 2)):
+        inside = lo + (np.floor((np.array(centre) - lo) / H) + 0.5) * H   # the centre of a cell of side H
+        dense.append(inside + rng.uniform(-0.45 * H, 0.45 * H, (m, 3)))
+    corner = lo + rng.uniform(0.0, 0.4 * H, (12, 3))
     return np.concatenate([block, *dense, corner]).astype(np.float32)
+
+
+def most_in_one_cell(points):
+    cells = np.floor((points - np.array(SimConfig().domain_lo)) / H).astype(int)
+    return np.unique(cells, axis=0, return_counts=True)[1].max()
 
 
 def test_lists_hold_exactly_the_particles_within_h(rng):
@@ -51,6 +59,7 @@ def test_lists_hold_exactly_the_particles_within_h(rng):
     sentinel to a multiple of 8. Tolerance: pairs within 1e-4 h of the radius are not judged either
     way (the kernel's float32 sum of squares may round across it, legitimately)."""
     points = clustered_cloud(rng)
+    assert most_in_one_cell(points) == 3 * LANES  # a cell whose group runs three rounds
     n = len(points)
     grid, pos = grid_and_positions(points)
     grid.build(pos, n, H)
@@ -73,7 +82,7 @@ def test_lists_hold_exactly_the_particles_within_h(rng):
             f"particle {i}: missing {sorted(sure - listed)}, extra {sorted(listed - possible)}"
         assert counts[i] - len(real) < 8
         longest = max(longest, len(real))
-    assert longest > 2 * LANES  # the dense cluster was really listed (groups of several rounds)
+    assert longest >= 3 * LANES - 1  # one near the middle of that cell lists all 23 others
     assert grid.max_seen[None] == longest
 
 
