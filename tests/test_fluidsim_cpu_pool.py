@@ -1,5 +1,6 @@
 """fluidsim's CPU thread pool (fluidsim.cpu_pool): it runs Taichi's parallel loops, correctly and
 with the same results as Taichi's own pool; its settings are checked."""
+import ctypes
 import os
 import subprocess
 import sys
@@ -53,6 +54,47 @@ def test_pool_runs_every_block_once(world):
     if cpu_pool.active()["workers"] > 0:
         assert after["jobs"] > before["jobs"]
         assert after["wakes"] > before["wakes"]
+
+
+_TASK = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int, ctypes.c_int)
+
+
+def test_pool_shares_and_steals_blocks_directly(world):
+    """The pool's parallel_for called directly (a Python task through ctypes): every block of loops
+    of 2 to 70000 blocks runs exactly once, also when the worker sleeps at the start (the caller
+    then runs its own share and takes the worker's); the workers take part in the shared loops;
+    a loop of more than 65535 blocks (the ticket's 16-bit field) runs on the caller alone."""
+    _pool_or_skip()
+    lib = cpu_pool._lib
+    workers = cpu_pool.active()["workers"]
+    runs, threads = [], set()
+
+    @_TASK
+    def task(context, thread_id, block):
+        runs.append(block)
+        threads.add(thread_id)
+
+    parallel_for = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, _TASK)(
+        lib.fluidsim_parallel_for_address())
+    for splits in (2, 3, 12, 13, 1000, 65535, 70000):
+        for asleep in (False, True):
+            if asleep:
+                time.sleep(2 * cpu_pool.active()["spin_us"] * 1e-6 + 0.002)
+            runs.clear()
+            threads.clear()
+            parallel_for(None, splits, 0, None, task)
+            assert sorted(runs) == list(range(splits)), (splits, asleep)
+            if splits > 65535:
+                assert threads == {0}
+            else:
+                assert threads <= set(range(workers + 1))
+    if workers:
+        seen = set()
+        for _ in range(20):   # the worker joins a long loop (each block holds the GIL briefly)
+            threads.clear()
+            parallel_for(None, 2000, 0, None, task)
+            seen |= threads
+        assert seen == set(range(workers + 1))
 
 
 def test_pool_results_match_taichi_pool(world):
