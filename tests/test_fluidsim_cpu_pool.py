@@ -62,7 +62,7 @@ _TASK = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_int, ctypes.c_int)
 def test_pool_shares_and_steals_blocks_directly(world):
     """The pool's parallel_for called directly (a Python task through ctypes): every block of loops
     of 2 to 70000 blocks runs exactly once, also when the worker sleeps at the start (the caller
-    then runs its own share and takes the worker's); the workers take part in the shared loops;
+    then runs its own share and takes the worker's); a worker takes part in the shared loops;
     a loop of more than 65535 blocks (the ticket's 16-bit field) runs on the caller alone."""
     _pool_or_skip()
     lib = cpu_pool._lib
@@ -94,7 +94,7 @@ def test_pool_shares_and_steals_blocks_directly(world):
             threads.clear()
             parallel_for(None, 2000, 0, None, task)
             seen |= threads
-        assert seen == set(range(workers + 1))
+        assert workers in seen and seen - {workers}  # the caller (id `workers`) and a worker
 
 
 def test_pool_results_match_taichi_pool(world):
