@@ -15,6 +15,7 @@ from .launch import FastKernel
 from .shapes import KIND_BOX, KIND_CONTAINER, KIND_MESH, KIND_SPHERE, MeshSDF, Shape
 
 vec3 = ti.types.vector(3, ti.f32)
+_EYE4 = np.eye(4, dtype=np.float32)
 BIG = 1e6
 
 
@@ -153,7 +154,7 @@ class ShapeTable:
         both = self._pose_buffer
         k = len(poses_cur)
         both[0, :k], both[1, :k] = poses_prev, poses_cur
-        both[:, k:] = np.eye(4, dtype=np.float32)
+        both[:, k:] = _EYE4  # slots a scene with more tools may have used
         self._upload_poses_fast(both)
 
     @ti.kernel
