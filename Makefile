@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 PYTEST := $(PYTHON) -m pytest
 
-.PHONY: install demo test test-quick test-all bench clean
+.PHONY: install demo test test-quick test-all test-avx2 bench clean
 
 $(PYTHON):
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,11 @@ test: $(STAMP)
 ## The fastest subset, for development loops.
 test-quick: $(STAMP)
 	$(PYTEST) -m "not slow" -q -x --ignore=tests/test_tasks_pour.py
+
+## The learner's tests as on an AVX2-only CPU (run by CI after `make test`): torch's kernels capped
+## at AVX2, tfn's native kernels built without AVX-512 (so without the bf16 ones), precision auto = fp32.
+test-avx2: $(STAMP)
+	ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 $(PYTEST) -m "not slow" -q tests/test_tfn_*.py
 
 ## All tests, slow ones included.
 test-all: $(STAMP)

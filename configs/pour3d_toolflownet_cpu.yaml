@@ -1,7 +1,7 @@
-# PourWater-3D, toolflownet, sized for this 2-vCPU machine: demos + training + evaluation of one
-# ToolFlowNet run within about 60 minutes (measured: 34 min in session 5, ~54 min before;
-# docs/results). Fewer demos, points, neighbours, epochs and evaluation
-# episodes than the paper (configs/pour3d_toolflownet_paper.yaml); bf16 MLPs.
+# PourWater-3D, toolflownet, sized for a 2-vCPU machine: demos + training + evaluation of one run
+# within about 60 minutes (docs/results/README.md has the measured wall times and CPUs).
+# Fewer demos, points, neighbours, epochs and evaluation episodes than the paper
+# (configs/pour3d_toolflownet_paper.yaml).
 task: PourWater-3D
 protocol: cpu
 protocol_seeds: [0]
@@ -14,7 +14,7 @@ policy:
   loss: pm
   consistency_weight: 0.5     # lambda (paper: 0.5 was best for PourWater-3D, Table 7)
   target_scale: 250.0
-  bf16: true
+  precision: auto            # bf16 where the CPU has it natively (AVX512-BF16 / AMX), else fp32
 data:
   path: data/PourWater-3D_50
   num_demos: 50

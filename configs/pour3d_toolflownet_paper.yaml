@@ -13,7 +13,7 @@ policy:
   loss: pm
   consistency_weight: 0.5     # lambda (paper: 0.5 was best for PourWater-3D, Table 7)
   target_scale: 250.0
-  bf16: false                 # exact float32 network (bf16 is a CPU speed option)
+  precision: fp32             # the exact float32 network of the paper
 data:
   path: data/PourWater-3D_100
   num_demos: 100

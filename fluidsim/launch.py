@@ -1,17 +1,26 @@
 """A short launch path for the Taichi kernels a step calls many times (CPU).
 
 Taichi's Python call path (argument processing, the template lookup, per-call closures) costs
-40-80 us per launch on this 2-vCPU machine, as much as a small kernel, and a PBF substep makes
-seven launches. `FastKernel` looks the compiled kernel up once per combination of template
-arguments, through Taichi's own call, and afterwards only fills a launch context and launches it
-(37-85 us less per launch, measured on `iterate` with no particles). Results are the same: the
-same compiled kernel runs on the same arguments (tested).
+tens of microseconds per launch, as much as a small kernel, and a PBF substep makes several
+launches. `FastKernel` looks the compiled kernel up once per combination of template arguments,
+through Taichi's own call, and afterwards only fills a launch context and launches it. Results are
+the same: the same compiled kernel runs on the same arguments (tested).
 
-It relies on Taichi 1.7's internal kernel objects (`Kernel.ensure_compiled`, `compiled_kernels`,
-`Program.compile_kernel / launch_kernel`); `pyproject.toml` pins Taichi to 1.7.x, and without them
-a warning says the path is off. With `FLUIDSIM_FAST_LAUNCH=0`, off the CPU (a GPU launch is
-asynchronous, its Python overhead hidden) or for argument kinds it does not fill, kernels are called
-the usual way; `FastKernel.fast` says which.
+It reads Taichi's internal kernel objects (`Kernel.ensure_compiled`, `compiled_kernels`,
+`return_type`, `has_print`, `Program.compile_kernel / launch_kernel`), which change between
+releases, so it is guarded three ways:
+
+- an exact-version gate: only the Taichi release it was written and tested against
+  (`TESTED_TAICHI_VERSION`) takes the short path; any other one uses Taichi's call, with one
+  warning;
+- a refusal of every kernel it cannot launch exactly: a return value or a `print` needs Taichi's
+  post-launch work (a sync, reading the result buffer), and an argument kind it does not fill
+  (anything but i32/i64/f32/f64 scalars, C-contiguous numpy arrays and templates); those kernels
+  always go through Taichi's call;
+- the fallback, Taichi's own call, is the same code path every kernel takes on its first launch
+  and off the CPU, and is tested against the short path.
+
+`FLUIDSIM_FAST_LAUNCH=0` switches the path off. `FastKernel.fast` says which path a kernel takes.
 """
 from __future__ import annotations
 
@@ -28,8 +37,29 @@ _ARRAY_DTYPES = {ti.f32: np.dtype(np.float32), ti.f64: np.dtype(np.float64), ti.
                  ti.i64: np.dtype(np.int64)}
 
 
+TESTED_TAICHI_VERSION = (1, 7, 4)
+"""The Taichi release whose internal kernel objects the short path was written against."""
+
+
 def fast_launch_enabled() -> bool:
+    """FLUIDSIM_FAST_LAUNCH is not "0"."""
     return os.environ.get("FLUIDSIM_FAST_LAUNCH", "1") != "0"
+
+
+_version_warned = False
+
+
+def taichi_version_supported(version: tuple | None = None) -> bool:
+    """Whether this Taichi (or `version`) is exactly TESTED_TAICHI_VERSION; warns once if not."""
+    global _version_warned
+    version = tuple(ti.__version__) if version is None else tuple(version)
+    if version == TESTED_TAICHI_VERSION:
+        return True
+    if not _version_warned:
+        _version_warned = True
+        _unavailable(f"Taichi {'.'.join(map(str, version))} is not the tested "
+                     f"{'.'.join(map(str, TESTED_TAICHI_VERSION))}")
+    return False
 
 
 class FastKernel:
@@ -49,6 +79,8 @@ class FastKernel:
         except AttributeError:  # not Taichi 1.7's kernel objects
             self.name, arguments = getattr(bound_kernel, "__name__", "kernel"), []
             fast = _unavailable("Taichi's kernel objects are not the 1.7 ones") if fast else False
+        if fast and (not fast_launch_enabled() or not taichi_version_supported()):
+            fast = False
         self._arity = len(arguments)
         for pos, arg in enumerate(arguments):
             ann = arg.annotation
@@ -62,7 +94,9 @@ class FastKernel:
                 self._setters.append((pos, _ARRAY, ann))
             else:
                 fast = False  # an argument kind this path does not fill: Taichi's own call
-        self.fast = bool(fast) and fast_launch_enabled()
+        if getattr(self._kernel, "return_type", None) is not None:
+            fast = False  # a return value is read back after a sync: Taichi's call
+        self.fast = bool(fast)
 
     def __call__(self, *args) -> None:
         if not self.fast:
@@ -74,6 +108,9 @@ class FastKernel:
         entry = self._compiled.get(key)
         if entry is None:
             self._bound(*args)  # compiles (or loads) and runs it, checking every argument
+            if self._kernel.has_print or self._kernel.return_type is not None:
+                self.fast = False  # known once compiled: it needs Taichi's post-launch sync
+                return
             instance = self._kernel.ensure_compiled(self._owner, *args)
             t_kernel = self._kernel.compiled_kernels[instance]
             prog = impl.get_runtime().prog

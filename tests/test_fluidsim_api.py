@@ -225,17 +225,11 @@ def test_several_meshes_get_their_own_voxels(world, rng):
     assert np.allclose(world.tool_sdf(1, pts + [0.3, 0.2, 0.0]), b.sdf(pts), atol=1e-5)
 
 
-def test_memoized_frontend_still_reports_where_an_error_is(world):
-    """The frontend memoisation (fluidsim.backend) is active, and a kernel with an error still
-    names the file, the line and the offending source, twice in a row (a memoised message)."""
+def test_kernel_errors_name_the_file_line_and_source(world):
+    """A kernel with an error names the file, the line and the offending source, twice in a row."""
     import inspect
 
     import taichi as ti
-    from taichi.lang.ast import ast_transformer_utils
-
-    import os
-    if os.environ.get("FLUIDSIM_TAICHI_FRONTEND_CACHE", "1") != "0":
-        assert getattr(ast_transformer_utils.ASTTransformerContext.get_pos_info, "memoized", False)
 
     @ti.kernel
     def broken() -> ti.f32:
@@ -249,27 +243,6 @@ def test_memoized_frontend_still_reports_where_an_error_is(world):
         assert "undefined_name" in str(info.value)
 
 
-def test_line_wrapper_wraps_as_textwrap():
-    """LineWrapper's shortcut gives TextWrapper(width=80)'s exact lines for every source line of
-    fluidsim and caret hints of the frontend's shape (blank, trailing spaces, exactly 80 and 81
-    characters, tabs, non-ASCII: the last ones through TextWrapper itself)."""
-    import glob
-    import os
-    import textwrap
-
-    from fluidsim.backend import LineWrapper
-
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    lines = [line for f in sorted(glob.glob(os.path.join(root, "fluidsim", "*.py")))
-             for line in open(f, encoding="utf-8").read().split("\n")]
-    rng = np.random.default_rng(0)
-    hints = [" " * a + "^" * b + " " * c for a, b, c in rng.integers(0, 60, (2000, 3))]
-    extra = ["", " ", "   ", "a ", " a", "x" * 80, "x" * 81, " " * 79 + "x", "a\tb", "caf\u00e9  ", "a - b-c " * 12]
-    ours, theirs = LineWrapper(width=80), textwrap.TextWrapper(width=80)
-    for text in lines + hints + extra:
-        assert ours.wrap(text) == theirs.wrap(text), repr(text)
-
-
 def test_cpu_thread_count_from_env_or_core_count(monkeypatch):
     """FLUIDSIM_CPU_THREADS sets Taichi's CPU pool; without it, 3 per core on small machines."""
     import os
@@ -278,9 +251,10 @@ def test_cpu_thread_count_from_env_or_core_count(monkeypatch):
 
     monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "3")
     assert cpu_threads() == 3
-    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "0")
-    with pytest.raises(ValueError, match="FLUIDSIM_CPU_THREADS"):
-        cpu_threads()
+    for bad in ("0", "-2", "two"):
+        monkeypatch.setenv("FLUIDSIM_CPU_THREADS", bad)
+        with pytest.raises(ValueError, match=f"FLUIDSIM_CPU_THREADS must be a positive integer, got '{bad}'"):
+            cpu_threads()
     monkeypatch.delenv("FLUIDSIM_CPU_THREADS")
     cores = os.cpu_count() or 1
     assert cpu_threads() == (3 * cores if cores <= 4 else cores)

@@ -1,4 +1,5 @@
 """PointNet++ parts and networks: sizes, module tree, padding, per-cloud sampling, no-skip ablation."""
+import contextlib
 import math
 
 import numpy as np
@@ -33,6 +34,13 @@ PAPER_TREE = """\
   (mlp): MLP(128, 128, 128, 3)"""
 
 SMALL = Hierarchy(neighbors1=16, neighbors2=16)
+
+
+def _native_if(use: bool, *kernels):
+    """The named native kernel families on (use) or switched off for the block."""
+    from tfn import native
+
+    return contextlib.nullcontext() if use else native.disabled(*kernels)
 
 
 def _clouds(sizes, c=2, seed=0):
@@ -166,11 +174,8 @@ def test_native_kernels_match_pytorch_reference():
     pos, x, counts = _clouds([300, 170], seed=5)
     plans = {}
     for use in (True, False):
-        pointops.USE_NATIVE = use
-        try:
+        with _native_if(use, "pointops"):
             plans[use] = build_plan(pos, counts, Hierarchy(neighbors1=32, neighbors2=16))
-        finally:
-            pointops.USE_NATIVE = True
     for key, value in plans[True].items():
         if value.is_floating_point():
             torch.testing.assert_close(value, plans[False][key], atol=1e-6, rtol=1e-5)
@@ -327,11 +332,8 @@ def test_native_fps_ties_and_threaded_knn():
     pos, counts = torch.from_numpy(pts)[None], torch.tensor([1500])
     got = {}
     for use in (True, False):
-        pointops.USE_NATIVE = use
-        try:
+        with _native_if(use, "pointops"):
             got[use] = pointops.farthest_point_sample(pos, counts, 0.3)[0]
-        finally:
-            pointops.USE_NATIVE = True
     assert torch.equal(got[True], got[False])
     queries = pts[rng.choice(1500, 700)]
     for k, r2, order in ((64, 0.04, True), (3, -1.0, False)):
@@ -382,8 +384,7 @@ def test_fused_pointnet_inference_matches_float32(module):
         for name, dtype, fused in (("fp32", torch.float32, False), ("torch", torch.bfloat16, False),
                                    ("fused", torch.bfloat16, True)):
             _set_compute_dtype(net, dtype)
-            modules.USE_NATIVE_FUSED_INFERENCE = fused
-            try:
+            with _native_if(fused, "fused_inference"):
                 pos0, x0 = pos.nan_to_num(), x.nan_to_num()
                 x1, pos1 = net.sa1_module(x0, pos0, plan["idx1"], plan["nbr1"], v1)
                 x2, pos2 = net.sa2_module(x1, pos1, plan["idx2"], plan["nbr2"], v2)
@@ -393,8 +394,6 @@ def test_fused_pointnet_inference_matches_float32(module):
                     out, valid = x2, v2
                 else:                                   # the global layer: one row per cloud
                     out, valid = net.sa3_module(x2, pos2, v2)[:, 0], torch.ones(2, dtype=torch.bool)
-            finally:
-                modules.USE_NATIVE_FUSED_INFERENCE = True
             results[name] = out.float()
     ref = results["fp32"]
     scale = float(ref[valid].abs().max())
@@ -456,14 +455,13 @@ def test_fused_batch_norm_relu_matches_pytorch(dtype):
         bn.weight.data = torch.rand(c, generator=torch.Generator().manual_seed(1)) + 0.5
         bn.bias.data = torch.rand(c, generator=torch.Generator().manual_seed(2)) - 0.5
         zz = z.clone().requires_grad_()
-        modules.USE_NATIVE_BN_RELU = use
         threads = torch.get_num_threads()
         torch.set_num_threads(3)                 # the native passes split the rows over 3 threads
         try:
-            y = modules.batch_norm_relu_train(zz, bn)
-            y.backward(gy)
+            with _native_if(use, "bn_relu"):
+                y = modules.batch_norm_relu_train(zz, bn)
+                y.backward(gy)
         finally:
-            modules.USE_NATIVE_BN_RELU = True
             torch.set_num_threads(threads)
         results.append([t.detach().float() for t in (y, zz.grad, bn.weight.grad, bn.bias.grad,
                                                       bn.running_mean, bn.running_var)])

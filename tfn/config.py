@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import yaml
 
+from .hardware import PRECISIONS
 from .policies import PolicyConfig
 
 
@@ -103,7 +104,14 @@ def parse_overrides(items: list[str]) -> dict:
 
 def config_from_dict(values: dict) -> Config:
     cfg = Config()
+    policy = (values or {}).get("policy")
+    if isinstance(policy, dict) and "bf16" in policy:
+        raise ValueError("config key 'policy.bf16' was replaced by 'policy.precision': auto (bf16 where the "
+                         "hardware has it, else fp32), fp32 or bf16")
     _fill(cfg, values or {})
+    if cfg.policy.precision not in PRECISIONS:
+        raise ValueError(f"config key 'policy.precision' must be one of {list(PRECISIONS)}, "
+                         f"got {cfg.policy.precision!r}")
     if cfg.protocol not in ("paper", "cpu", "test"):
         raise ValueError(f"protocol must be 'paper', 'cpu' or 'test', got {cfg.protocol!r}")
     return cfg

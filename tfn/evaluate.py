@@ -46,7 +46,7 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
     env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
             "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
-            "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results}
+            "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results, **policy.precision.as_dict()}
 
 
 def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):

@@ -42,21 +42,9 @@ class _MaxOverNeighbours(torch.autograd.Function):
 
 
 def _native_max_ok(x: torch.Tensor) -> bool:
-    return (USE_NATIVE_MAX and x.device.type == "cpu" and x.is_contiguous() and x.shape[-2] <= 255
+    return (x.device.type == "cpu" and x.is_contiguous() and x.shape[-2] <= 255
             and x.shape[-1] <= native.MAX_OVER_K_CHANNELS
-            and str(x.dtype).split(".")[-1] in native.MAX_OVER_K_DTYPES and native.library() is not None)
-
-
-# use the C kernels of tfn.native for the fused last layer + max when they build (False: PyTorch)
-USE_NATIVE_MAX = True
-# eval PointNet layers in one native pass per neighbourhood when it builds (bf16; False: PyTorch)
-USE_NATIVE_FUSED_INFERENCE = True
-# the bf16 forward of the fused last Linear + max in one native pass (False: blocked matmuls + C max)
-USE_NATIVE_LINEAR_MAX_KERNEL = True
-# the first Linear of a PointNet layer in training from its per-point part, natively (False: PyTorch)
-USE_NATIVE_GROUPED_FIRST_LAYER = True
-# training BatchNorm + ReLU fused natively when it builds (False: PyTorch)
-USE_NATIVE_BN_RELU = True
+            and str(x.dtype).split(".")[-1] in native.MAX_OVER_K_DTYPES and native.available("linear_max"))
 
 
 class _LinearMaxOverNeighbours(torch.autograd.Function):
@@ -75,7 +63,7 @@ class _LinearMaxOverNeighbours(torch.autograd.Function):
         m, k, _ = x.shape
         cout = w.shape[0]
         fused = None
-        if x.dtype == torch.bfloat16 and USE_NATIVE_LINEAR_MAX_KERNEL and w.shape[1] % 2 == 0:
+        if x.dtype == torch.bfloat16 and w.shape[1] % 2 == 0:
             # one pass in registers (AVX512-BF16), the maximum of the float32 sums
             fused = native.linear_max_bf16(x, native.vnni_pairs(w), torch.get_num_threads())
         if fused is not None:
@@ -160,9 +148,9 @@ class _BatchNormReLU(torch.autograd.Function):
 def batch_norm_relu_train(x: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
     """relu(bn(x)) for x (M, C) in training mode, updating bn's running statistics (momentum) as
     nn.BatchNorm1d does; natively fused where it applies, else the two PyTorch ops."""
-    fused = (USE_NATIVE_BN_RELU and x.device.type == "cpu" and x.ndim == 2 and x.is_contiguous() and x.shape[0] > 1
+    fused = (x.device.type == "cpu" and x.ndim == 2 and x.is_contiguous() and x.shape[0] > 1
              and x.dtype in (torch.float32, torch.bfloat16) and bn.affine and bn.track_running_stats
-             and bn.momentum is not None and native.library() is not None)
+             and bn.momentum is not None and native.available("bn_relu"))
     if not fused:
         x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True,
                                      bn.momentum, bn.eps)
@@ -326,8 +314,8 @@ def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
     centres (M, 3) flat, nbr (M, K) flat indices into B * N points, rows (R,) -> (R, C_out) bf16;
     None where it does not apply (float32 compute, not three layers, sizes, no kernel)."""
     c1, c2, c3 = mlp.channels[1:] if len(mlp.channels) == 4 else (0, 0, 0)
-    if (not USE_NATIVE_FUSED_INFERENCE or mlp.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
-            or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or native.library() is None):
+    if (mlp.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
+            or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or not native.available("fused_inference")):
         return None
     w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp)
     b, n = pos.shape[:2]
@@ -367,7 +355,7 @@ class PointNetConv(nn.Module):
             out = self._fused_inference(x, pos, centres, nbr, centre_valid)
             if out is not None:
                 return out
-        elif USE_NATIVE_GROUPED_FIRST_LAYER and pos.device.type == "cpu" and native.library() is not None:
+        elif pos.device.type == "cpu" and native.available("grouped_first_layer"):
             # (inference without the fused kernel keeps the cache-sized blocks below)
             return self._native_grouped(x, pos, centres, nbr, centre_valid)
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES

@@ -11,6 +11,12 @@
 #include <immintrin.h>
 #endif
 
+/* the build's cache key (tfn/native_build.py checks it before loading a cached library) */
+#ifndef TFN_BUILD_KEY
+#define TFN_BUILD_KEY "unkeyed"
+#endif
+__attribute__((used)) const char tfn_build_key[] = "tfn-build-key:" TFN_BUILD_KEY;
+
 /* positions (n, 3) -> three coordinate arrays (vectorisable distance loops) */
 static float *soa(const float *pos, int64_t n) {
     float *c = (float *)malloc(sizeof(float) * 3 * (n ? n : 1));

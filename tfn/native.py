@@ -1,4 +1,4 @@
-"""Optional native kernels (C, compiled on first use, loaded with ctypes) for this CPU.
+"""Native kernels of the learner (C, compiled on first use for this CPU, loaded with ctypes).
 
 - Sampling and neighbour search (`fps`, `knn`): the PyTorch versions in tfn.pointops are the
   reference; these compute the same indices for one cloud at a time (float32 squared distances
@@ -8,47 +8,89 @@
   `linear_max_bf16`, `linear_max_backward`).
 - Training BatchNorm + ReLU (`bn_relu_forward/backward`) and the first Linear of a PointNet layer
   from its per-point part (`grouped_affine`): fewer passes over the (S * K, C) activations, which
-  are memory bound here.
+  are memory bound.
 - The whole eval PointNet layer per neighbourhood (`pointnet_max_bf16`), activations in cache.
 
-The bf16 matmul kernels need AVX512-BF16 (they report "not available" otherwise and the callers
-use PyTorch); the others are plain C that the compiler vectorises. Parallel kernels split rows
-over POSIX threads (torch's thread count); each output row or per-thread partial sum is computed
-in a fixed order, so results are deterministic for a thread count. The library is built with the
-system C compiler (`cc`, override with $CC; -march=native when available) into $TFN_CACHE or
-~/.cache/tfn; without a compiler everything falls back to PyTorch. Set TFN_NATIVE=0 to disable.
+The library is built for the CPU that runs it (`-march=native`, capped by ONEDNN_MAX_CPU_ISA /
+ATEN_CPU_CAPABILITY as tfn.hardware reads them: a cap below AVX-512 builds without it), cached
+per processor (tfn.native_build), into $TFN_CACHE or ~/.cache/tfn. The bf16 kernels exist only
+in builds with AVX512-BF16 (they report "not available" otherwise and the callers use their
+PyTorch path); the others are plain C that the compiler vectorises for the CPU at hand. Parallel
+kernels split rows over POSIX threads (torch's thread count); each output row or per-thread
+partial sum is computed in a fixed order, so results are deterministic for a thread count.
+
+Every kernel has a PyTorch path that computes the same function. Where the library cannot be
+built (no compiler), one warning says so and PyTorch runs; TFN_NATIVE=0 selects PyTorch without
+a warning. `disabled(...)` switches single kernel families off for a block (A/B timings, tests).
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
+import platform
+import warnings
 
 import numpy as np
+
+from .hardware import isa_cap
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native.c")
 with open(_SOURCE_FILE) as _f:
     _SOURCE = _f.read()
 
+KERNELS = ("pointops", "linear_max", "fused_inference", "grouped_first_layer", "bn_relu")
+"""The kernel families: sampling and neighbours (fps, knn); the training last Linear + max over
+neighbours and its backward; the eval PointNet layer in one pass (bf16 builds); the training first
+Linear from its per-point part; the training BatchNorm + ReLU."""
+
 _lib = None
 _tried = False
+_off: set = set()
+
+
+def enabled() -> bool:
+    """TFN_NATIVE is not "0"."""
+    return os.environ.get("TFN_NATIVE", "1") != "0"
+
+
+def compile_flags() -> list[list[str]]:
+    """The flag variants tried, best first: this CPU's vector units (without AVX-512 where
+    tfn.hardware's cap forbids it), then a plain build. -ffp-contract=off keeps the float
+    arithmetic, hence the indices, the same on every build; no OpenMP: torch has its own threads."""
+    base = ["-O3", "-ffp-contract=off", "-pthread"]
+    native = base + ["-march=native"]
+    avx512_allowed, _, _ = isa_cap()
+    if not avx512_allowed and platform.machine().lower() in ("x86_64", "amd64"):
+        native.append("-mno-avx512f")          # (switches off every AVX-512 subset with it)
+    return [native, base]
 
 
 def _build() -> ctypes.CDLL | None:
-    if os.environ.get("TFN_NATIVE", "1") == "0":
+    if not enabled():
         return None
-    from fluidsim.native_build import build_shared_library, cache_dir  # (imports Taichi: only when building)
+    from . import native_build
 
-    # this CPU's vector units if the compiler can (-ffp-contract=off keeps the float arithmetic,
-    # hence the indices, the same); no OpenMP: torch has its own threads
-    base = ["-O3", "-ffp-contract=off", "-pthread"]
-    lib_path = build_shared_library("pointops", _SOURCE, cache_dir("TFN_CACHE", "tfn"),
-                                    [base + ["-march=native"], base], libraries=("m",))
-    if lib_path is None:
+    lib_path = native_build.build_shared_library("pointops", _SOURCE,
+                                                 native_build.cache_dir("TFN_CACHE", "tfn"),
+                                                 compile_flags(), libraries=("m",))
+    why = native_build.last_error or "no C compiler"
+    lib = None
+    if lib_path is not None:
+        try:
+            lib = ctypes.CDLL(lib_path)
+        except OSError as exc:
+            why = f"cannot load {lib_path}: {exc}"
+    if lib is None:
+        warnings.warn(f"tfn.native: the C kernels are not available ({why}); PyTorch computes the same "
+                      "functions, slower. TFN_NATIVE=0 selects PyTorch without this warning.",
+                      RuntimeWarning, stacklevel=3)
         return None
-    try:
-        lib = ctypes.CDLL(lib_path)
-    except OSError:
-        return None
+    _declare(lib)
+    return lib
+
+
+def _declare(lib) -> None:
     i64, f32 = ctypes.c_int64, ctypes.c_float
     ptr = ctypes.c_void_p
     lib.tfn_fps.argtypes = [ptr, i64, i64, ptr]
@@ -66,16 +108,37 @@ def _build() -> ctypes.CDLL | None:
     f64 = ctypes.c_double
     lib.tfn_bn_relu_forward.argtypes = [ptr, i64, i64, i64, ptr, ptr, f64, i64, ptr, ptr, ptr, ptr, ptr]
     lib.tfn_bn_relu_backward.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr]
-    return lib
 
 
 def library():
-    """The loaded native library, or None (no compiler, disabled)."""
+    """The loaded native library, or None (no compiler, TFN_NATIVE=0)."""
     global _lib, _tried
     if not _tried:
         _tried = True
         _lib = _build()
     return _lib
+
+
+def available(kernel: str) -> bool:
+    """Whether the kernel family `kernel` (one of KERNELS) runs natively: built and not disabled."""
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown native kernel family {kernel!r}; known: {', '.join(KERNELS)}")
+    return kernel not in _off and library() is not None
+
+
+@contextlib.contextmanager
+def disabled(*kernels: str):
+    """Within the block the named kernel families (default: all) use their PyTorch path."""
+    names = kernels or KERNELS
+    unknown = [k for k in names if k not in KERNELS]
+    if unknown:
+        raise ValueError(f"unknown native kernel families {unknown}; known: {', '.join(KERNELS)}")
+    added = [k for k in names if k not in _off]
+    _off.update(added)
+    try:
+        yield
+    finally:
+        _off.difference_update(added)
 
 
 def _c(a: np.ndarray, dtype) -> np.ndarray:

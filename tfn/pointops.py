@@ -24,12 +24,8 @@ import torch
 
 from . import native
 
-# use the C kernels of tfn.native when they build (same indices; set False to force PyTorch)
-USE_NATIVE = True
-
-
 def _native_ok(t: torch.Tensor) -> bool:
-    return USE_NATIVE and t.device.type == "cpu" and native.library() is not None
+    return t.device.type == "cpu" and native.available("pointops")
 
 # distance blocks are computed this many (centre x point) pairs at a time (memory bound)
 _BLOCK_PAIRS = 1 << 22

@@ -24,6 +24,7 @@ import yaml
 from . import checkpoint
 from .config import Config, config_to_dict, load_config
 from .data import FlowDataset, collate, to_device
+from .hardware import cpu_model
 from .policies import TaskSpec, build_policy
 from .perf import tune_malloc
 from .rollout import make_env, resolve, run_episodes, spec_field, success_rate
@@ -94,6 +95,7 @@ class Workspace:
         self.spec = TaskSpec(cfg.task, list(self.demos.class_names), list(self.demos.action_dims))
         self.device = torch.device(cfg.train.device)
         self.policy = build_policy(cfg.policy, self.spec).to(self.device)
+        self.policy.set_compute_dtype(self.device)
         if cfg.train.compile:
             for mod in self.policy.net.modules():
                 if type(mod).__name__ == "MLP":
@@ -253,6 +255,7 @@ class Workspace:
             "mean_success": mean, "mean_normalized_success": None if mean is None else norm(mean),
             "num_demos": self.cfg.data.num_demos, "train_samples": len(self.dataset),
             "wall_s_this_invocation": round(wall_s, 1),
+            **self.policy.precision.as_dict(), "cpu": cpu_model(),
         }
 
 

@@ -1,7 +1,8 @@
 """Throughput benchmarks: `python -m tools.bench {sim,render,tfn,all} [--json]`.
 
 Each suite lives in its own module (`tools/bench_<suite>.py`) with a `run(args) -> dict` function
-and an `add_arguments(parser)` function. With `--json` the last line printed is one JSON object.
+and an `add_arguments(parser)` function. With `--json` the last line printed is one JSON object, which names the CPU (`lscpu`'s model name)
+and whether it has AVX-512.
 """
 from __future__ import annotations
 
@@ -20,7 +21,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     args, rest = parser.parse_known_args(argv)
     suites = SUITES if args.suite == "all" else (args.suite,)
-    results: dict = {}
+    from tfn.hardware import cpu_flags, cpu_model
+
+    results: dict = {"cpu": cpu_model(), "avx512": "avx512f" in cpu_flags()}   # figures differ per CPU
+    print(f"cpu: {results['cpu']} ({'with' if results['avx512'] else 'without'} AVX-512)")
     for name in suites:
         module = importlib.import_module(f"tools.bench_{name}")
         sub = argparse.ArgumentParser(prog=f"python -m tools.bench {name}")

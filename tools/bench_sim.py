@@ -1,10 +1,9 @@
 """Simulator throughput: a moving, tilting container of water at 2k, 5k and 10k particles.
 
 Reports particle-substeps per second, seconds per env step (8 inner steps), the fixed cost of an
-env step (the scene with ~100 particles: launches and thread-pool dispatches), 5k particles on
-Taichi's own thread pool for comparison (`fluidsim.cpu_pool`), the time of a new world's first
-step in a fresh process (cold: empty Taichi cache; warm: cache filled) and a per-stage profile at
-5k particles. Part of `python -m tools.bench sim [--json]`.
+env step (the scene with ~100 particles: launches and thread-pool dispatches), the Taichi thread
+count used, the time of a new world's first step in a fresh process (cold: empty Taichi cache;
+warm: cache filled) and a per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
 """
 from __future__ import annotations
 
@@ -124,7 +123,8 @@ def first_step_seconds(cache_dir: str) -> float:
 
 
 def run(args) -> dict:
-    from fluidsim import World, cpu_pool
+    from fluidsim import World
+    from fluidsim.backend import cpu_threads
 
     world = World()
     results: dict = {}
@@ -147,15 +147,7 @@ def run(args) -> dict:
     i, n, cup = moving_container_scene(world, 100)
     results["seconds_per_env_step_fixed"], _ = time_env_steps(world, i, cup, steps)
     print(f"fixed cost per env step (the scene with {n} particles): {results['seconds_per_env_step_fixed']:.4f} s")
-    pool = cpu_pool.active()
-    results["cpu_pool"] = pool if pool is not None else "taichi"
-    if pool is not None:  # the same 5k scene on Taichi's own thread pool, in this process
-        i, n, cup = moving_container_scene(world, 5000)
-        with cpu_pool.taichi_pool():
-            sec, _ = time_env_steps(world, i, cup, steps)
-        results["particle_substeps_per_s_5k_taichi_pool"] = n * 8 * world.cfg.substeps / sec
-        print(f"5k on Taichi's thread pool instead of fluidsim's ({pool['workers']} worker(s) + the caller): "
-              f"{results['particle_substeps_per_s_5k_taichi_pool']:.3g} particle-substeps/s")
+    results["taichi_cpu_threads"] = cpu_threads()
     results["profile_5k"] = stage_profile()
     print("profile at 5k (fraction of solver time):", json.dumps(results["profile_5k"]))
     if not args.no_compile:

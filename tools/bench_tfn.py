@@ -1,9 +1,17 @@
-"""Benchmark suite `tfn` for tools.bench: ToolFlowNet training step and inference on this machine.
+"""Benchmark suite `tfn` for tools.bench: ToolFlowNet training step and inference on this machine,
+against the machine's own limit.
 
 Training step: batch 24 of synthetic segmented clouds (uniform in a 0.6 m box, 30% tool points),
 the paper's network, cached sampling/neighbour plans (as tfn.train does), Adam, for 2000 points /
-64 neighbours (paper protocol) and 512 / 16. Inference: one 2000-point cloud through `act()`
-(plan computation included, i.e. the rollout latency). Peak memory: the process's maximum RSS.
+64 neighbours (paper protocol) and 512 / 16 (the `cpu` protocol). Inference: one 2000-point cloud
+through `act()` (plan computation included, i.e. the rollout latency). Peak memory: the process's
+maximum RSS.
+
+The floor: the network's FLOPs (counted by torch.utils.flop_counter on the PyTorch reference
+path: every Linear as a dense GEMM, forward and backward, the model FLOPs of an MFU figure)
+divided by the GEMM rate this machine reaches at the chosen precision, measured in the same run
+(the best of a few large matmuls on torch's threads). `*_floor_ratio_*` = measured time / floor:
+1.0 would mean every cycle spent in GEMMs at the machine's best rate.
 """
 from __future__ import annotations
 
@@ -16,18 +24,25 @@ import numpy as np
 import tfn  # noqa: F401  (first: sets OMP_WAIT_POLICY before torch starts its threads)
 import torch
 
+from tfn import native
 from tfn.data import collate
+from tfn.hardware import resolve_precision
 from tfn.networks import build_plan
 from tfn.perf import tune_malloc
 from tfn.policies import PolicyConfig, TaskSpec, build_policy
 
 SPEC = TaskSpec("PourWater-3D", ["tool", "target", "water"], [0, 1, 5])
+GEMM_SHAPES = ((2048, 2048, 2048), (4096, 512, 1024), (16384, 128, 256))
+"""(M, K, N) of the matmuls whose best rate is the machine's GEMM limit: a square one and two of
+the network's own aspect (many rows, a few hundred channels)."""
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--batch", type=int, default=24)
     parser.add_argument("--steps", type=int, default=4, help="timed training steps per size")
-    parser.add_argument("--fp32", action="store_true", help="also time without bf16 autocast")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="the MLPs' arithmetic (auto: bf16 where the hardware has it, else fp32)")
+    parser.add_argument("--fp32", action="store_true", help="also time the 2000-point step in fp32")
     parser.add_argument("--compile", action="store_true", help="torch.compile the MLPs (adds warm-up)")
     parser.add_argument("--baseline", action="store_true",
                         help="also time the plain path in the same run (fp32, PyTorch sampling and "
@@ -48,9 +63,15 @@ def _samples(n_points: int, batch: int, cfg: PolicyConfig, seed: int = 0) -> dic
     return collate(out)
 
 
-def _policy(n_points: int, k: int, bf16: bool, compile_: bool):
+def _observation(n_points: int) -> dict:
+    rng = np.random.default_rng(1)
+    return {"points": rng.uniform(0, 0.6, (n_points, 3)).astype(np.float32),
+            "classes": rng.choice(3, n_points, p=[0.3, 0.3, 0.4]), "pivot": np.zeros(3, np.float32)}
+
+
+def _policy(n_points: int, k: int, precision: str, compile_: bool):
     torch.manual_seed(0)
-    cfg = PolicyConfig(max_points=n_points, neighbors1=k, neighbors2=k, bf16=bf16)
+    cfg = PolicyConfig(max_points=n_points, neighbors1=k, neighbors2=k, precision=precision)
     policy = build_policy(cfg, SPEC)
     if compile_:
         for m in policy.net.modules():
@@ -59,15 +80,15 @@ def _policy(n_points: int, k: int, bf16: bool, compile_: bool):
     return policy, cfg
 
 
-def time_train_step(n_points: int, k: int, batch: int, steps: int, bf16: bool = True,
+def time_train_step(n_points: int, k: int, batch: int, steps: int, precision: str = "auto",
                     compile_: bool = False, cached_plan: bool = True) -> float:
     """Median seconds of a training step after one warm-up step."""
-    return _train_step_times(n_points, k, batch, steps, bf16, compile_, cached_plan)[0]
+    return _train_step_times(n_points, k, batch, steps, precision, compile_, cached_plan)[0]
 
 
-def _train_step_times(n_points, k, batch, steps, bf16=True, compile_=False, cached_plan=True):
+def _train_step_times(n_points, k, batch, steps, precision="auto", compile_=False, cached_plan=True):
     """-> (median, best) seconds of `steps` training steps after one warm-up step."""
-    policy, cfg = _policy(n_points, k, bf16, compile_)
+    policy, cfg = _policy(n_points, k, precision, compile_)
     data = _samples(n_points, batch, cfg)
     if not cached_plan:
         data.pop("plan")
@@ -84,13 +105,11 @@ def _train_step_times(n_points, k, batch, steps, bf16=True, compile_=False, cach
     return float(np.median(times[1:])), float(np.min(times[1:]))
 
 
-def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple[float, float, float]:
+def time_inference(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float, float]:
     """-> (median ms per act() call, of which ms for the plan, best ms per act() call)."""
-    policy, cfg = _policy(n_points, k, bf16, False)
+    policy, cfg = _policy(n_points, k, precision, False)
     policy.eval()  # as a loaded checkpoint is (tfn.checkpoint): act() then switches no modes
-    rng = np.random.default_rng(1)
-    obs = {"points": rng.uniform(0, 0.6, (n_points, 3)).astype(np.float32),
-           "classes": rng.choice(3, n_points, p=[0.3, 0.3, 0.4]), "pivot": np.zeros(3, np.float32)}
+    obs = _observation(n_points)
     policy.act(obs)
     t_act, t_plan = [], []
     pos = torch.from_numpy(obs["points"])[None]
@@ -104,26 +123,78 @@ def time_inference(n_points: int, k: int, reps: int, bf16: bool = True) -> tuple
     return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act))
 
 
+def model_flops(n_points: int, k: int, batch: int) -> tuple[float, float]:
+    """-> (FLOPs of one training step, forward and backward, of `batch` clouds; FLOPs of one
+    inference of one cloud), counted on the PyTorch reference path in float32 (the native kernels
+    are invisible to the counter and compute the same functions)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    policy, cfg = _policy(n_points, k, "fp32", False)
+    data = _samples(n_points, batch, cfg)
+    with native.disabled():
+        policy.train()
+        with FlopCounterMode(display=False) as counter:
+            loss, _ = policy.compute_loss(data)
+            loss.backward()
+        train = counter.get_total_flops()
+        policy.eval()
+        with FlopCounterMode(display=False) as counter:
+            policy.act(_observation(n_points))
+        infer = counter.get_total_flops()
+    return float(train), float(infer)
+
+
+def gemm_rate(dtype: torch.dtype, reps: int = 3) -> tuple[float, tuple]:
+    """-> (the best FLOP/s of torch.matmul over GEMM_SHAPES in `dtype` on torch's threads, its shape)."""
+    best, best_shape = 0.0, None
+    g = torch.Generator().manual_seed(0)
+    for m, kk, n in GEMM_SHAPES:
+        a = torch.randn(m, kk, generator=g).to(dtype)
+        b = torch.randn(kk, n, generator=g).to(dtype)
+        torch.matmul(a, b)
+        fastest = min(_timed(lambda: torch.matmul(a, b)) for _ in range(reps))
+        rate = 2.0 * m * kk * n / fastest
+        if rate > best:
+            best, best_shape = rate, (m, kk, n)
+    return best, best_shape
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
 def run(args) -> dict:
     steps = 2 if args.quick else args.steps
     reps = 5 if args.quick else 20
-    res = {"torch_threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(),
+    precision = resolve_precision(args.precision, "cpu")
+    res = {"native_kernels": native.library() is not None,
+           **precision.as_dict(), "torch_threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(),
            "load_avg_1m_before": os.getloadavg()[0]}     # other jobs on the machine inflate timings
+    name = precision.name
     # median of the timed steps (the figure to quote) and the best one (this machine is shared)
-    res["train_step_s_2000"], res["train_step_s_2000_best"] = _train_step_times(2000, 64, args.batch, steps, True,
+    res["train_step_s_2000"], res["train_step_s_2000_best"] = _train_step_times(2000, 64, args.batch, steps, name,
                                                                                 args.compile)
-    res["train_step_s_512"], res["train_step_s_512_best"] = _train_step_times(512, 16, args.batch, steps, True,
+    res["train_step_s_512"], res["train_step_s_512_best"] = _train_step_times(512, 16, args.batch, steps, name,
                                                                               args.compile)
     if args.baseline:
-        from tfn import pointops
-        pointops.USE_NATIVE = False
-        try:
-            res["train_step_s_2000_plain_fp32"] = time_train_step(2000, 64, args.batch, 1, False, False, False)
-        finally:
-            pointops.USE_NATIVE = True
-    if args.fp32:
-        res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, False)
-    res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"] = time_inference(2000, 64, reps)
+        with native.disabled("pointops"):
+            res["train_step_s_2000_plain_fp32"] = time_train_step(2000, 64, args.batch, 1, "fp32", False, False)
+    if args.fp32 and name != "fp32":
+        res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, "fp32")
+    res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"] = time_inference(2000, 64, reps, name)
+    rate, shape = gemm_rate(precision.dtype)
+    res["gemm_gflops"], res["gemm_shape"] = rate / 1e9, list(shape)
+    for n_points, k, key in ((2000, 64, "2000"), (512, 16, "512")):
+        train_flops, infer_flops = model_flops(n_points, k, args.batch)
+        res[f"train_step_gflop_{key}"] = train_flops / 1e9
+        res[f"train_step_floor_s_{key}"] = train_flops / rate
+        res[f"train_step_floor_ratio_{key}"] = res[f"train_step_s_{key}"] / res[f"train_step_floor_s_{key}"]
+        if key == "2000":
+            res["infer_gflop_2000"] = infer_flops / 1e9
+            res["infer_floor_ms_2000"] = 1e3 * infer_flops / rate
+            res["infer_floor_ratio_2000"] = res["infer_ms_2000"] / res["infer_floor_ms_2000"]
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["load_avg_1m_after"] = os.getloadavg()[0]
     for k, v in res.items():

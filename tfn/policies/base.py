@@ -19,6 +19,7 @@ import torch
 from torch import nn
 
 from ..data import obs_to_batch, to_device
+from ..hardware import resolve_precision
 from ..networks import Hierarchy
 
 METHODS: dict[str, type["Policy"]] = {}
@@ -59,7 +60,7 @@ class PolicyConfig:
     loss: str = "pm"                 # toolflownet: "pm" (Eq. 3) or "mse" (after SVD); directvector: "mse" or "pm"
     consistency_weight: float = 0.1  # lambda of Eq. 4 (paper: 0.1; 0.5 best for PourWater-3D)
     min_tool_points: int = 3         # fewer tool points: the SVD reports a degenerate cloud
-    bf16: bool = False               # bf16 autocast for the MLPs (SVD and distances stay fp32)
+    precision: str = "auto"          # MLP arithmetic: "auto" (bf16 where native, else fp32), "fp32", "bf16"
 
     @property
     def hierarchy(self) -> Hierarchy:
@@ -86,12 +87,14 @@ class Policy(nn.Module):
         mask[dims] = 1
         self.register_buffer("action_mask", mask, persistent=False)
 
-    def set_compute_dtype(self) -> None:
-        """bf16 activations in every MLP when cfg.bf16 (parameters, SVD, distances stay float32)."""
-        dtype = torch.bfloat16 if self.cfg.bf16 else torch.float32
+    def set_compute_dtype(self, device="cpu") -> None:
+        """The MLPs' arithmetic for cfg.precision on `device` (tfn.hardware.resolve_precision; call
+        again after moving the policy to another device): bf16 or float32 activations, parameters,
+        SVD and distances float32 either way. The choice and its reason are in `self.precision`."""
+        self.precision = resolve_precision(self.cfg.precision, str(torch.device(device).type))
         for module in self.net.modules():
             if hasattr(module, "compute_dtype"):
-                module.compute_dtype = dtype
+                module.compute_dtype = self.precision.dtype
 
     def run_net(self, batch: dict) -> torch.Tensor:
         plan = batch.get("plan")
