@@ -73,6 +73,11 @@ class SimConfig:
     """Neighbour-grid cells per kernel radius. 1: cells of side h, which the list build's groups of
     one cell's particles suit best (`fluidsim.neighbors`); 2 checks fewer candidates per group,
     (5/6)^3 ~ 58% of them, but in 25 shorter cell ranges instead of 9, and groups of ~1 particle."""
+    serial_max_particles: int = 700
+    """On the CPU, scenes of at most this many particles run every loop of a substep on one thread:
+    a parallel loop costs tens of microseconds of thread wake-ups, a substep has a dozen, and below
+    about this count one core finishes a loop in less time (docs/performance.md). 0: always in
+    parallel. Results do not depend on it (every loop writes per-particle slots)."""
     max_tools: int = 4
     """Capacity of the kinematic tool table."""
     mesh_voxels: int = 72 ** 3
@@ -88,6 +93,9 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value > 0):
                 raise ValueError(f"SimConfig.{name} must be a positive integer, got {value!r}")
+        if not (isinstance(self.serial_max_particles, int) and self.serial_max_particles >= 0):
+            raise ValueError(f"SimConfig.serial_max_particles must be a non-negative integer, "
+                             f"got {self.serial_max_particles!r}")
         if self.scorr_n > 15:
             raise ValueError(f"SimConfig.scorr_n must be at most 15, got {self.scorr_n}")
         for name in ("relaxation", "scorr_k", "xsph_viscosity", "vorticity_epsilon", "cohesion",

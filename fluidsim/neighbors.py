@@ -105,11 +105,12 @@ class NeighborGrid:
     @ti.kernel
     def build(self, pos: ti.template(), n: ti.i32, h: ti.f32):
         """Neighbour lists for positions pos[0, :n] (a 2-row field: the solver's prediction buffers)."""
-        self.build_lists(pos, n, h)
+        self.build_lists(pos, n, h, False)
 
     @ti.func
-    def build_lists(self, pos: ti.template(), n, h):
-        """The stages of `build`, for inlining into a solver kernel."""
+    def build_lists(self, pos: ti.template(), n, h, serial: ti.template()):
+        """The stages of `build`, for inlining into a solver kernel (`serial`: the list loop on one
+        thread too)."""
         # The short stages run serially on the CPU (see backend.serial_short_loops).
         ti.loop_config(serialize=True)
         for _ in range(1):
@@ -144,14 +145,15 @@ class NeighborGrid:
             self.sorted_ids[slot] = i
             self.sorted_pos[slot] = pos[0, i]
             self.cell_count[cell] += 1
-        self.list_cell_groups(n, h)
+        self.list_cell_groups(n, h, serial)
 
     @ti.func
-    def list_cell_groups(self, n, h):
+    def list_cell_groups(self, n, h, serial: ti.template()):
         """Each particle's neighbours within h, for groups of up to LANES particles of one cell at a
         time (see the module docstring). A loop over the sorted slots, so each thread gets an equal
         share of particles; the first slot of each group does the group's work."""
         last = self.list_capacity - 1
+        ti.loop_config(serialize=serial)
         for t in range(n):
             box_lo = self.box_lo[None]
             ext = self.box_hi[None] - box_lo + 1

@@ -246,7 +246,8 @@ class PBFSolver:
 
     # --- the stages of one substep -----------------------------------------------------------
     @ti.func
-    def predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
+    def predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, serial: ti.template()):
+        ti.loop_config(serialize=serial)
         for i in range(n):
             v = self.v[i] + dt * vec3(gx, gy, gz)
             self.v[i] = v
@@ -269,12 +270,13 @@ class PBFSolver:
         return c6 * t * t * t, (cs * u * u * inv_r) * r
 
     @ti.func
-    def compute_lambda(self, n: ti.i32, src: ti.i32):
+    def compute_lambda(self, n: ti.i32, src: ti.i32, serial: ti.template()):
         """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         eps = self.k["epsilon"][None]
         unilateral = self.k["unilateral"][None]
+        ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[src, i]
             rho = c6 * h2 * h2 * h2  # self contribution W(0)
@@ -297,7 +299,8 @@ class PBFSolver:
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
 
     @ti.func
-    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template()):
+    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template(),
+                         serial: ti.template()):
         """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions;
         in the `last` iteration also `finalize` (it needs the particle's own position only, so it
         shares this loop instead of a parallel pass of its own: one thread-pool dispatch less).
@@ -307,6 +310,7 @@ class PBFSolver:
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
+        ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[src, i]
             lam_i = self.lam[i]
@@ -349,7 +353,7 @@ class PBFSolver:
         self.x[i] = p
 
     @ti.func
-    def compute_vorticity(self, n: ti.i32, last: ti.i32):
+    def compute_vorticity(self, n: ti.i32, last: ti.i32, serial: ti.template()):
         """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), and the XSPH-smoothed velocity
         v_i + c sum_j (v_j - v_i) W_ij / rho0 into v_new (the same pair terms and neighbour velocities:
         `apply_viscosity` then needs no velocity of a neighbour). Pair terms at the positions of the
@@ -357,6 +361,7 @@ class PBFSolver:
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         c_visc = self.k["xsph"][None]
+        ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[last, i]
             vi = self.v[i]
@@ -393,7 +398,7 @@ class PBFSolver:
         return eta, pull
 
     @ti.func
-    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template()):
+    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template(), serial: ti.template()):
         """Vorticity confinement and, when `cohesive`, cohesion added to v_new (which holds the XSPH
         velocity, see compute_vorticity), then v <- v_new.
 
@@ -402,6 +407,7 @@ class PBFSolver:
         h, h2, c6, cs = self.kernel_constants()
         eps_vort = self.k["vorticity"][None]
         coh = self.k["cohesion"][None]
+        ti.loop_config(serialize=serial)
         for i in range(n):
             eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, cohesive)
             vi = self.v_new[i] + (dt * coh / h) * pull
@@ -442,24 +448,27 @@ class PBFSolver:
 
     # --- the kernels: one launch per group of stages (a launch costs ~40 us on a CPU) ----------
     @ti.kernel
-    def begin_substep(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32):
+    def begin_substep(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32,
+                      serial: ti.template()):
+        """(`serial`, like every kernel of a substep: all its loops on one thread, see `substep`.)"""
         self.ball.predict(dt, vec3(gx, gy, gz))
-        self.predict(n, dt, gx, gy, gz)
-        self.grid.build_lists(self.pred, n, h)
+        self.predict(n, dt, gx, gy, gz, serial)
+        self.grid.build_lists(self.pred, n, h, serial)
 
     @ti.kernel
-    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template()):
+    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template(), serial: ti.template()):
         """(`scorr_n`: s_corr's exponent, compiled in: a config with another one compiles its own.)"""
-        self.compute_lambda(n, src)
-        self.apply_correction(n, src, last, dt, scorr_n)
+        self.compute_lambda(n, src, serial)
+        self.apply_correction(n, src, last, dt, scorr_n, serial)
 
     @ti.kernel
-    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template()):
+    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template(),
+                    serial: ti.template()):
         """(`cohesive`: compiled with the cohesion term; a world without cohesion never compiles
         that variant, one neighbour loop less to compile at its first step.)"""
         self.ball.apply_fluid_impulse(n, particle_mass, dt)
-        self.compute_vorticity(n, 1 - src)
-        self.apply_viscosity(n, 1 - src, dt, cohesive)
+        self.compute_vorticity(n, 1 - src, serial)
+        self.apply_viscosity(n, 1 - src, dt, cohesive, serial)
 
     def sort_storage(self, n: int) -> None:
         """Put the first n particles' state in the cell order of the last neighbour build
@@ -470,9 +479,10 @@ class PBFSolver:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
         dt = cfg.substep_dt
         begin, iterate, end = self._substep_kernels
-        begin(n, dt, *cfg.gravity, cfg.kernel_radius)
+        serial = self.serial_short and n <= cfg.serial_max_particles
+        begin(n, dt, *cfg.gravity, cfg.kernel_radius, serial)
         src = 0
         for it in range(cfg.iterations):
-            iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n)
+            iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n, serial)
             src = 1 - src
-        end(n, src, dt, cfg.particle_mass, cfg.cohesion > 0)
+        end(n, src, dt, cfg.particle_mass, cfg.cohesion > 0, serial)

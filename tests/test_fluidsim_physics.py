@@ -180,6 +180,29 @@ def test_determinism_bit_identical(world):
         assert np.array_equal(u, v)
 
 
+def test_serial_substeps_match_parallel_ones(world):
+    """Small scenes run a substep's loops on one thread (SimConfig.serial_max_particles). LLVM
+    compiles the serial and the parallel loop forms separately (with fast math), so the two agree
+    to float rounding, not bit for bit: after one inner step of the scripted scene (175
+    particles, a ball) positions within 1e-8 m (float32 spacing at 0.1 m is 7e-9 m) and velocities
+    within 1e-6 m/s; each form is itself deterministic."""
+    cfg = world.cfg
+    runs = {}
+    try:
+        for name, limit in (("serial", 100_000), ("parallel", 0)):
+            world.cfg = cfg.replace(serial_max_particles=limit)
+            runs[name] = [_scripted_run(world, steps=1) for _ in range(2)]
+    finally:
+        world.cfg = cfg
+    assert world.num_particles > 100
+    for name, (first, again) in runs.items():
+        assert all(np.array_equal(u, v) for u, v in zip(first, again)), name
+    (pos_s, vel_s, ball_s), (pos_p, vel_p, ball_p) = runs["serial"][0], runs["parallel"][0]
+    assert np.abs(pos_s - pos_p).max() <= 1e-8
+    assert np.abs(vel_s - vel_p).max() <= 1e-6
+    assert np.abs(ball_s - ball_p).max() <= 1e-8
+
+
 def _launchers(world):
     s = world.solver
     return [s._begin_substep, s._iterate, s._end_substep, s._sort_particles, s.shapes._upload_poses_fast]
@@ -212,10 +235,10 @@ def test_fast_launch_checks_its_arguments(world):
     _scripted_run(world, steps=1)  # every launcher has its compiled kernel
     s = world.solver
     with pytest.raises(TypeError, match="iterate: argument 1 must be an integer"):
-        s._iterate(world.num_particles, 0.5, 0, 0.005, world.cfg.scorr_n)
+        s._iterate(world.num_particles, 0.5, 0, 0.005, world.cfg.scorr_n, True)
     with pytest.raises(TypeError, match="iterate: argument 3 must be a number"):
-        s._iterate(world.num_particles, 0, 0, "0.005", world.cfg.scorr_n)
-    with pytest.raises(TypeError, match="iterate: takes 5 arguments, got 4"):
+        s._iterate(world.num_particles, 0, 0, "0.005", world.cfg.scorr_n, True)
+    with pytest.raises(TypeError, match="iterate: takes 6 arguments, got 4"):
         s._iterate(world.num_particles, 0, 0, 0.005)
     poses = np.zeros((2, s.shapes.max_tools, 4, 4))
     with pytest.raises(TypeError, match="_upload_poses: argument 0 must be float32"):

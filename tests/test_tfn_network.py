@@ -256,10 +256,12 @@ def test_inference_path_equals_the_autograd_eval_path(bf16):
         modules.PointNetConv.INFERENCE_BLOCK_ELEMENTS = old
 
 
-@pytest.mark.parametrize("dtype,cout", [(torch.float32, 40), (torch.bfloat16, 40), (torch.bfloat16, 64)])
+@pytest.mark.parametrize("dtype,cout", [(torch.float32, 40), (torch.float32, 64), (torch.bfloat16, 40),
+                                        (torch.bfloat16, 64)])
 def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
     """max_k(x W^T) without the (M, K, C_out) product: the same maxima and the same gradients as
-    the dense product followed by max(dim). float32: 1e-5 relative (summation order). bf16 with 40
+    the dense product followed by max(dim). float32: 1e-5 relative (summation order; with 64
+    outputs the register kernel, fused multiply-adds, 13 rows: a padded 6-row tile). bf16 with 40
     outputs (blocked matmuls + C max): equal maxima; with 64 (the register kernel, float32 sums
     rounded once, 13 rows: a padded 4-row tile) against the float32 product: maxima within one bf16
     rounding (2^-8 relative), gradients 1e-2 of the scale (bf16 rounding of the gradients)."""
@@ -288,6 +290,8 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
         modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS = old
     if register_kernel:
         torch.testing.assert_close(y.float(), y_ref.detach(), rtol=2 ** -8, atol=0)
+    elif dtype == torch.float32 and cout % 16 == 0:
+        torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5 * float(y_ref.detach().abs().max()))
     else:
         assert torch.equal(y, y_ref)
     rtol = 1e-5 if dtype == torch.float32 else 1e-2
@@ -361,11 +365,13 @@ def _set_compute_dtype(net, dtype):
 
 @pytest.mark.parametrize("module", ["sa1_module", "sa2_module", "sa3_module"])
 def test_fused_pointnet_inference_matches_float32(module):
-    """The native eval pass of a PointNet layer (bf16 layers 2-3, one neighbourhood at a time) is
-    as close to the float32 network as the PyTorch bf16 path is: bf16 keeps 8 significant bits, so
-    each rounding is up to 0.4% and three layers give ~1% of the output's scale; allowed: 3% of the
-    scale, and at most twice the PyTorch bf16 path's largest error. Padded centres (NaN padding
-    points) and neighbour counts that are not a multiple of the kernel's 4-row tile are included."""
+    """The native eval pass of a PointNet layer (one neighbourhood at a time). float32: equal to
+    the PyTorch float32 path within 1e-5 of the output's scale (summation order, fused
+    multiply-adds). bf16 (layers 2-3; AVX512-BF16 builds): as close to the float32 network as the
+    PyTorch bf16 path is: bf16 keeps 8 significant bits, so each rounding is up to 0.4% and three
+    layers give ~1% of the output's scale; allowed: 3% of the scale, and at most twice the PyTorch
+    bf16 path's largest error. Padded centres (NaN padding points) and neighbour counts that are
+    not a multiple of the kernels' row tiles (4 and 6) are included."""
     from tfn import modules, native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
@@ -382,7 +388,7 @@ def test_fused_pointnet_inference_matches_float32(module):
     results = {}
     with torch.no_grad():
         for name, dtype, fused in (("fp32", torch.float32, False), ("torch", torch.bfloat16, False),
-                                   ("fused", torch.bfloat16, True)):
+                                   ("fused", torch.bfloat16, True), ("fused_fp32", torch.float32, True)):
             _set_compute_dtype(net, dtype)
             with _native_if(fused, "fused_inference"):
                 pos0, x0 = pos.nan_to_num(), x.nan_to_num()
@@ -402,6 +408,8 @@ def test_fused_pointnet_inference_matches_float32(module):
     assert torch.isfinite(results["fused"]).all()
     assert (results["fused"][~valid] == 0).all()
     assert err_fused <= 0.03 * scale and err_fused <= 2 * err_torch + 1e-3 * scale, (err_fused, err_torch, scale)
+    err_fp32 = float((results["fused_fp32"] - ref)[valid].abs().max())
+    assert err_fp32 <= 1e-5 * scale and (results["fused_fp32"][~valid] == 0).all(), (err_fp32, scale)
 
 
 def test_fused_pointnet_inference_is_independent_of_threads():
@@ -434,6 +442,32 @@ def test_fused_pointnet_inference_is_independent_of_threads():
     h2 = torch.relu(h1 @ w2 + args[7]).bfloat16().float()
     ref = (h2 @ w3).amax(1) + args[9]
     torch.testing.assert_close(outs[0].float(), ref, rtol=0, atol=0.01 * float(ref.abs().max()))
+
+
+def test_fused_pointnet_inference_fp32_is_independent_of_threads():
+    """The float32 kernel: 1, 2 or 3 threads (over centres, or over output columns for a single
+    centre) give bit-identical outputs, equal to a float32 evaluation of the same function within
+    1e-5 of its scale (summation order, fused multiply-adds); 13 neighbours: a padded 6-row tile."""
+    from tfn import native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(3)
+    n, s, k, c1, c2, c3 = 300, 50, 13, 16, 32, 48
+    pos = torch.rand(n, 3, generator=g)
+    nbr = torch.randint(0, n, (s, k), generator=g)
+    centres = pos[nbr[:, 0]].contiguous()
+    w2, w3 = torch.randn(c2, c1, generator=g), torch.randn(c3, c2, generator=g)
+    args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
+            native.panels16(w2), torch.randn(c2, generator=g), native.panels16(w3), torch.randn(c3, generator=g))
+    outs = [native.pointnet_max_f32(*args, threads=t) for t in (1, 2, 3)]
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    for t in (2, 3):
+        one = native.pointnet_max_f32(torch.tensor([5]), *args[1:], threads=t)
+        assert torch.equal(one[0], outs[0][5])
+    h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5])
+    h2 = torch.relu(h1 @ w2.t() + args[7])
+    ref = (h2 @ w3.t()).amax(1) + args[9]
+    torch.testing.assert_close(outs[0], ref, rtol=0, atol=1e-5 * float(ref.abs().max()))
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

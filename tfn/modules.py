@@ -66,6 +66,9 @@ class _LinearMaxOverNeighbours(torch.autograd.Function):
         if x.dtype == torch.bfloat16 and w.shape[1] % 2 == 0:
             # one pass in registers (AVX512-BF16), the maximum of the float32 sums
             fused = native.linear_max_bf16(x, native.vnni_pairs(w), torch.get_num_threads())
+        elif x.dtype == torch.float32 and cout % 16 == 0:
+            # one pass in registers (float32 tiles with FMA)
+            fused = native.linear_max_f32(x, native.panels16(w), torch.get_num_threads())
         if fused is not None:
             y, arg = fused
         else:
@@ -292,37 +295,45 @@ class MLP(nn.Module):
         return f"MLP({', '.join(str(c) for c in self.channels)})"
 
 
-def _fused_eval_weights(mlp: "MLP"):
-    """Eval weights of a 3-layer MLP for tfn.native.pointnet_max_bf16: (W1x, b1, R, W2, b2, W3,
-    b3) with BatchNorm folded, float32 except W2, W3 bf16 in VNNI pairs; R = the first layer's
-    columns for the 3 relative coordinates. Cached with the folded layers (MLP._layers)."""
+def _fused_eval_weights(mlp: "MLP", dtype: torch.dtype):
+    """Eval weights of a 3-layer MLP for the fused kernels (tfn.native.pointnet_max_bf16 / _f32):
+    (W1x, b1, R, W2, b2, W3, b3) with BatchNorm folded, float32 except W2, W3, packed for the
+    kernel of `dtype` (bf16 VNNI pairs or float32 panels); R = the first layer's columns for the
+    3 relative coordinates. Cached with the folded layers (MLP._layers)."""
     layers = mlp._layers(False, True, torch.float32)
-    if mlp._fused_cache is not None and mlp._fused_cache[0] is layers:
-        return mlp._fused_cache[1]
+    if mlp._fused_cache is not None and mlp._fused_cache[0] is layers and mlp._fused_cache[1] == dtype:
+        return mlp._fused_cache[2]
     (w1, b1, _), (w2, b2, _), (w3, b3, _) = layers
     c = w1.shape[1] - 3
+    pack = native.vnni_pairs if dtype == torch.bfloat16 else native.panels16
     packed = (w1[:, :c].contiguous(), torch.zeros(w1.shape[0]) if b1 is None else b1.contiguous(),
-              w1[:, c:].t().contiguous(), native.vnni_pairs(w2),
-              torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), native.vnni_pairs(w3), b3.contiguous())
-    mlp._fused_cache = (layers, packed)
+              w1[:, c:].t().contiguous(), pack(w2),
+              torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), pack(w3), b3.contiguous())
+    mlp._fused_cache = (layers, dtype, packed)
     return packed
 
 
 def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
     """max over neighbours j of mlp([x_j, pos_j - c_i]) for the centres `rows`, in eval, in one
-    native pass per neighbourhood (tfn.native.pointnet_max_bf16): x (B, N, C) or None, pos (B, N, 3),
-    centres (M, 3) flat, nbr (M, K) flat indices into B * N points, rows (R,) -> (R, C_out) bf16;
-    None where it does not apply (float32 compute, not three layers, sizes, no kernel)."""
+    native pass per neighbourhood (tfn.native.pointnet_max_bf16 or _f32, by the compute dtype):
+    x (B, N, C) or None, pos (B, N, 3), centres (M, 3) flat, nbr (M, K) flat indices into B * N
+    points, rows (R,) -> (R, C_out) in the compute dtype; None where it does not apply (not three
+    layers, sizes, no kernel)."""
     c1, c2, c3 = mlp.channels[1:] if len(mlp.channels) == 4 else (0, 0, 0)
-    if (mlp.compute_dtype != torch.bfloat16 or pos.device.type != "cpu"
-            or c1 % 16 or c2 % 64 or c3 % 64 or c1 == 0 or not native.available("fused_inference")):
+    dtype = mlp.compute_dtype
+    if dtype == torch.bfloat16:
+        kernel, fits = native.pointnet_max_bf16, not (c1 % 16 or c2 % 64 or c3 % 64)
+    elif dtype == torch.float32:
+        kernel, fits = native.pointnet_max_f32, not (c1 % 8 or c2 % 16 or c3 % 16)
+    else:
         return None
-    w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp)
+    if not fits or c1 == 0 or pos.device.type != "cpu" or not native.available("fused_inference"):
+        return None
+    w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp, dtype)
     b, n = pos.shape[:2]
     p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
-    return native.pointnet_max_bf16(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(),
-                                    centres.float().contiguous(), p1.contiguous(), r1, w2, b2, w3, b3,
-                                    torch.get_num_threads())
+    return kernel(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(), centres.float().contiguous(),
+                  p1.contiguous(), r1, w2, b2, w3, b3, torch.get_num_threads())
 
 
 class PointNetConv(nn.Module):

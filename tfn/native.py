@@ -41,7 +41,7 @@ with open(_SOURCE_FILE) as _f:
 
 KERNELS = ("pointops", "linear_max", "fused_inference", "grouped_first_layer", "bn_relu")
 """The kernel families: sampling and neighbours (fps, knn); the training last Linear + max over
-neighbours and its backward; the eval PointNet layer in one pass (bf16 builds); the training first
+neighbours and its backward; the eval PointNet layer in one pass (float32, and bf16 builds); the training first
 Linear from its per-point part; the training BatchNorm + ReLU."""
 
 _lib = None
@@ -103,6 +103,10 @@ def _declare(lib) -> None:
     lib.tfn_pointnet_max_bf16.restype = i64
     lib.tfn_linear_max_bf16.argtypes = [ptr, i64, i64, i64, ptr, i64, i64, ptr, ptr]
     lib.tfn_linear_max_bf16.restype = i64
+    lib.tfn_pointnet_max_f32.argtypes = [ptr, i64, ptr, i64] + [ptr] * 8 + [i64] * 4 + [ptr]
+    lib.tfn_pointnet_max_f32.restype = i64
+    lib.tfn_linear_max_f32.argtypes = [ptr, i64, i64, i64, ptr, i64, i64, ptr, ptr]
+    lib.tfn_linear_max_f32.restype = i64
     lib.tfn_grouped_affine.argtypes = [ptr] * 6 + [i64] * 5 + [ptr]
     lib.tfn_grouped_affine_backward.argtypes = [ptr] * 5 + [i64] * 6 + [ptr, ptr]
     f64 = ctypes.c_double
@@ -190,6 +194,51 @@ def linear_max_backward(grad, arg, x, w):
         grad.data_ptr(), arg.data_ptr(), x.data_ptr(), w.data_ptr(), m, k, cin, cout,
         dx.data_ptr(), dw.data_ptr())
     return dx, dw
+
+
+def panels16(w):
+    """(cout, cin) weight -> (cout / 16, cin, 16) float32, the layout of the float32 kernels: per
+    panel of 16 outputs, for each input its 16 weights side by side."""
+    cout, cin = w.shape
+    return w.detach().float().t().reshape(cin, cout // 16, 16).permute(1, 0, 2).contiguous()
+
+
+def pointnet_max_f32(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
+    """The fused inference of a PointNet layer in float32 (see the C source): as pointnet_max_bf16,
+    but w2 (c2 / 16, c1, 16) and w3 (c3 / 16, c2, 16) float32 panels (panels16) -> out (s, c3)
+    float32, or None where these sizes have no kernel."""
+    import torch
+
+    tensors = (rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3)
+    if not all(t.is_contiguous() and t.device.type == "cpu" for t in tensors):
+        raise ValueError("pointnet_max_f32: contiguous CPU tensors expected")
+    c1, c2, c3 = p1.shape[1], w2.shape[0] * 16, w3.shape[0] * 16
+    k = nbr.shape[1]
+    if w2.shape != (c2 // 16, c1, 16) or w3.shape != (c3 // 16, c2, 16) or r1.shape != (3, c1):
+        raise ValueError(f"pointnet_max_f32: inconsistent shapes {[tuple(t.shape) for t in tensors]}")
+    out = torch.empty((rows.shape[0], c3), dtype=torch.float32)
+    done = library().tfn_pointnet_max_f32(
+        rows.data_ptr(), rows.shape[0], nbr.data_ptr(), k, pos.data_ptr(), centres.data_ptr(),
+        p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
+        c1, c2, c3, int(threads), out.data_ptr())
+    return out if done else None
+
+
+def linear_max_f32(x, w_panels, threads: int):
+    """max over K of x @ w.T with the argmax: x (M, K, Cin) contiguous float32 CPU, w_panels from
+    panels16(w) -> (y (M, Cout) float32, arg (M, Cout) uint8), or None where these sizes have no
+    kernel."""
+    import torch
+
+    m, k, cin = x.shape
+    cout = w_panels.shape[0] * 16
+    if x.dtype != torch.float32 or not x.is_contiguous() or w_panels.shape != (cout // 16, cin, 16):
+        raise ValueError(f"linear_max_f32: bad input {x.dtype} {tuple(x.shape)}, {tuple(w_panels.shape)}")
+    y = torch.empty((m, cout), dtype=torch.float32)
+    arg = torch.empty((m, cout), dtype=torch.uint8)
+    done = library().tfn_linear_max_f32(x.data_ptr(), m, k, cin, w_panels.data_ptr(), cout, int(threads),
+                                        y.data_ptr(), arg.data_ptr())
+    return (y, arg) if done else None
 
 
 def pointnet_max_bf16(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
