@@ -20,11 +20,11 @@ data:
   num_demos: 50
   generate_seed: 0
 train:
-  epochs: 40
+  epochs: 20
   batch_size: 24
   lr: 1.0e-4
   seed: 0
 eval:
-  every_epochs: 10
+  every_epochs: 5
   episodes: 10
   seed_start: 100000
