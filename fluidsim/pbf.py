@@ -332,8 +332,8 @@ class PBFSolver:
 
     @ti.func
     def finalize(self, i, p, dt):
-        """Friction and restitution against tools at particle i's final position p, then its velocity
-        from positions; x <- p."""
+        """Friction and restitution against tools at particle i's final position p, clamped into the
+        world box, then its velocity from positions; x <- p."""
         clearance = self.k["clearance"][None]
         band = clearance + 0.25 * self.k["spacing"][None]
         mu, e = self.k["friction"][None], self.k["restitution"][None]
@@ -349,6 +349,8 @@ class PBFSolver:
                 if rel_n < 0:
                     rel_n = -e * rel_n
                 p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
+        # friction moves p with the tool (down, too): keep it in the world box, as `project` does
+        p = ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
         self.v[i] = (p - x) / dt
         self.x[i] = p
 

@@ -113,11 +113,24 @@ class World:
 
         jitter: uniform perturbation as a fraction of the spacing (needs `rng`).
         """
-        s = spacing or self.cfg.spacing
+        self._check_owner()
+        s = self.cfg.spacing if spacing is None else spacing
+        if isinstance(s, bool) or not isinstance(s, (int, float, np.floating, np.integer)) \
+                or not (math.isfinite(s) and s > 0):
+            raise ValueError(f"add_fluid_block: spacing must be a positive finite number of metres, got {spacing!r}")
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"add_fluid_block: lo and hi must be 3 finite numbers each, got {lo!r}, {hi!r}")
         if np.any(hi <= lo):
             raise ValueError(f"add_fluid_block: hi {tuple(hi)} must exceed lo {tuple(lo)} on every axis")
-        counts = np.maximum(1, np.floor((hi - lo) / s + 1e-6).astype(int))
+        # the lattice's size before it is built: a tiny spacing must not allocate gigabytes
+        extent = np.floor((hi - lo) / s + 1e-6)
+        room = self.cfg.max_particles - self.num_particles
+        if float(np.prod(np.maximum(1.0, extent))) > room:
+            raise ValueError(f"add_fluid_block: a lattice of spacing {s} m over {tuple(lo)}..{tuple(hi)} has "
+                             f"{float(np.prod(np.maximum(1.0, extent))):.3g} particles, more than the "
+                             f"{room} left of SimConfig.max_particles={self.cfg.max_particles}")
+        counts = np.maximum(1, extent.astype(int))
         axes = [lo[a] + (np.arange(counts[a]) + 0.5) * s for a in range(3)]
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
         if jitter > 0:
@@ -207,13 +220,16 @@ class World:
         return self._poses[index].copy()
 
     def ball_position(self) -> np.ndarray:
+        self._check_owner()
         return self.solver.ball.center.to_numpy().astype(np.float64)
 
     def ball_velocity(self) -> np.ndarray:
+        self._check_owner()
         return self.solver.ball.velocity.to_numpy().astype(np.float64)
 
     @property
     def has_ball(self) -> bool:
+        self._check_owner()
         return bool(self.solver.ball.active[None])
 
     def tool_sdf(self, index: int, points) -> np.ndarray:
@@ -253,8 +269,11 @@ class World:
     def _check_owner(self) -> None:
         if getattr(self.solver, "owner", None) is not self:
             raise RuntimeError("this World's fields now hold another World's scene (Worlds of one capacity "
-                               "share them); call clear() and rebuild, or keep one World per process")
+                               "share them, and so do two envs in one process): call clear() and rebuild "
+                               "this one, give the other World another SimConfig.max_particles, or run "
+                               "each env in its own process (e.g. gymnasium's AsyncVectorEnv)")
 
     def _check_tool(self, index: int) -> None:
+        self._check_owner()
         if not (isinstance(index, (int, np.integer)) and 0 <= index < len(self.tools)):
             raise IndexError(f"no tool {index}: the world has {len(self.tools)} tool(s)")

@@ -40,11 +40,32 @@ def merge(base: Mapping, changes: Mapping, strict: bool = True, where: str = "co
     for key, value in expand_dotted(changes).items():
         if strict and key not in out:
             raise KeyError(f"unknown key {key!r} in {where}; valid keys: {sorted(out)}")
+        if strict and not _same_kind(out[key], value):
+            raise ValueError(f"{where}.{key} must be {_kind(out[key])} like its default {out[key]!r}, got {value!r}")
         if isinstance(value, Mapping) and isinstance(out.get(key), Mapping):
             out[key] = merge(out[key], value, strict, f"{where}.{key}")
         else:
             out[key] = copy.deepcopy(value)
     return out
+
+
+def _kind(value) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, (list, tuple)):
+        return "a list"
+    if isinstance(value, Mapping):
+        return "a mapping"
+    return type(value).__name__
+
+
+def _same_kind(default, value) -> bool:
+    """Whether an override may replace `default` (a default of None accepts anything)."""
+    return default is None or _kind(default) == _kind(value)
 
 
 def expand_dotted(changes: Mapping) -> dict:

@@ -39,7 +39,7 @@ EPISODE_ARRAYS: dict[str, tuple[type, tuple]] = {
 STEP_KEYS = ("points", "classes", "tool_pose", "pivot", "action", "action_commanded", "state", "reward")
 
 
-def _atomic_write_bytes(path: str, write) -> None:
+def atomic_write(path: str, write) -> None:
     """Call `write(fileobj)` on a temporary file next to `path`, then rename it onto `path`."""
     folder, name = os.path.split(os.path.abspath(path))
     tmp = os.path.join(folder, f".{name}.tmp-{os.getpid()}")
@@ -116,9 +116,37 @@ def validate_episode(arrays: Mapping[str, np.ndarray], num_classes: int, where: 
     classes = arrays["classes"]
     if classes.size and (classes.min() < 0 or classes.max() >= num_classes):
         raise ValueError(f"{where}: 'classes' has values outside [0, {num_classes})")
-    for key in ("points", "tool_pose", "pivot", "action"):
-        if not np.all(np.isfinite(arrays[key])):
+    for key, (dtype, _) in EPISODE_ARRAYS.items():
+        a = arrays[key]
+        if a.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: '{key}' has dtype {a.dtype}, expected {np.dtype(dtype)}")
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             raise ValueError(f"{where}: '{key}' has non-finite values")
+    poses = arrays["tool_pose"].astype(np.float64)
+    if len(poses):
+        rot = poses[:, :3, :3]
+        gram = np.abs(np.einsum("tji,tjk->tik", rot, rot) - np.eye(3)).max()
+        bottom = np.abs(poses[:, 3, :] - [0.0, 0.0, 0.0, 1.0]).max()
+        det = np.linalg.det(rot)
+        # float32 storage of a rotation: R^T R = I to ~1e-6; 1e-4 allows rounding, not a scale
+        if gram > 1e-4 or bottom > 1e-6 or np.any(det < 0):
+            raise ValueError(f"{where}: 'tool_pose' is not a rigid transform (|R^T R - I| = {gram:.3g}, "
+                             f"last row off by {bottom:.3g}, det min {det.min():.3g})")
+
+
+def config_hash(task_config: Mapping) -> str:
+    """A short hash of a task configuration (canonical JSON), recorded in the manifest."""
+    import hashlib
+
+    text = json.dumps(task_config, sort_keys=True, separators=(",", ":"), default=list)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _differing_keys(a, b, prefix: str = "") -> list[str]:
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [prefix.rstrip(".") or "(root)"] if a != b else []
+    return [k for key in sorted(set(a) | set(b), key=str) for k in _differing_keys(a.get(key), b.get(key),
+                                                                                    f"{prefix}{key}.")]
 
 
 class DatasetWriter:
@@ -147,11 +175,19 @@ class DatasetWriter:
                 if self.manifest[key] != want:
                     raise ValueError(f"{manifest_path}: existing dataset has {key}={self.manifest[key]!r}, "
                                      f"cannot continue it with {key}={want!r}")
+            if task_config is not None:
+                made = json.loads(json.dumps(self.manifest.get("task_config", {}), default=list))
+                now = json.loads(json.dumps(dict(task_config), default=list))
+                if made != now:
+                    raise ValueError(f"{manifest_path}: existing dataset was made with another task config "
+                                     f"(differs in {_differing_keys(made, now)}); continue it with the same "
+                                     "settings, or write to a new folder")
         else:
             self.manifest = {
                 "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "task": task,
                 "class_names": list(class_names), "action_dims": [int(d) for d in action_dims],
-                "task_config": dict(task_config or {}), "episodes": [],
+                "task_config": dict(task_config or {}), "config_hash": config_hash(dict(task_config or {})),
+                "episodes": [],
                 "counts": {"attempted": 0, "kept": 0, "failed": 0}, "failed_seeds": [],
                 "versions": {"numpy": np.__version__, "python": platform.python_version(),
                              **dict(versions or {})},
@@ -176,7 +212,7 @@ class DatasetWriter:
         index = self.num_episodes
         name = _episode_file(index)
         validate_episode(arrays, len(self.manifest["class_names"]), os.path.join(self.path, name))
-        _atomic_write_bytes(os.path.join(self.path, name), lambda f: np.savez_compressed(f, **arrays))
+        atomic_write(os.path.join(self.path, name), lambda f: np.savez_compressed(f, **arrays))
         self.manifest["episodes"].append(
             {"file": name, "seed": int(seed), "steps": int(len(arrays["action"])), "success": bool(success)})
         counts = self.manifest["counts"]
@@ -197,7 +233,33 @@ class DatasetWriter:
 
     def _write_manifest(self) -> None:
         text = json.dumps(self.manifest, indent=1, sort_keys=True).encode()
-        _atomic_write_bytes(os.path.join(self.path, MANIFEST), lambda f: f.write(text))
+        atomic_write(os.path.join(self.path, MANIFEST), lambda f: f.write(text))
+
+
+def _check_entries(manifest: dict, manifest_path: str) -> None:
+    """Episode entries: file names inside the folder (no path), no duplicate files or seeds,
+    integer seeds and positive step counts."""
+    episodes = manifest["episodes"]
+    if not isinstance(episodes, list):
+        raise ValueError(f"{manifest_path}: 'episodes' must be a list")
+    files, seeds = set(), set()
+    for k, entry in enumerate(episodes):
+        if not isinstance(entry, dict) or not all(key in entry for key in ("file", "seed", "steps")):
+            raise ValueError(f"{manifest_path}: episode entry {k} must have 'file', 'seed' and 'steps'")
+        name, seed, steps = entry["file"], entry["seed"], entry["steps"]
+        if (not isinstance(name, str) or not name or os.path.basename(name) != name or name in (".", "..")
+                or os.path.isabs(name) or "\\" in name):
+            raise ValueError(f"{manifest_path}: episode entry {k} names {name!r}, not a file inside the dataset folder")
+        for value, what in ((seed, "seed"), (steps, "steps")):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{manifest_path}: episode entry {k} has {what} {value!r}, not an integer")
+        if steps < 1:
+            raise ValueError(f"{manifest_path}: episode entry {k} has {steps} steps")
+        if name in files or seed in seeds:
+            raise ValueError(f"{manifest_path}: episode entry {k} repeats "
+                             f"{'file ' + repr(name) if name in files else 'seed ' + str(seed)}")
+        files.add(name)
+        seeds.add(seed)
 
 
 def read_manifest(path: str, task: str | None = None) -> dict:
@@ -206,10 +268,10 @@ def read_manifest(path: str, task: str | None = None) -> dict:
     if not os.path.isfile(manifest_path):
         raise FileNotFoundError(f"{manifest_path}: no dataset manifest here")
     try:
-        with open(manifest_path) as f:
-            manifest = json.load(f)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{manifest_path}: not valid JSON ({e})") from None
+        with open(manifest_path, "rb") as f:
+            manifest = json.loads(f.read().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{manifest_path}: not valid JSON ({type(e).__name__}: {str(e)[:120]})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise ValueError(f"{manifest_path}: format is {got!r}, expected {FORMAT_NAME!r}")
@@ -219,6 +281,7 @@ def read_manifest(path: str, task: str | None = None) -> dict:
     for key in ("task", "class_names", "action_dims", "episodes", "counts"):
         if key not in manifest:
             raise ValueError(f"{manifest_path}: missing key {key!r}")
+    _check_entries(manifest, manifest_path)
     if task is not None and manifest["task"] != task:
         raise ValueError(f"{manifest_path}: dataset is for task {manifest['task']!r}, expected {task!r}")
     return manifest
@@ -248,6 +311,12 @@ class DemoDataset:
                 raise ValueError(f"{os.path.join(self.path, entry['file'])}: listed in the manifest but missing")
         self._cache: OrderedDict[int, dict] = OrderedDict()
         self._cache_size = cache_episodes
+
+    def verify(self) -> None:
+        """Read and validate every episode once (a fast pass: a corrupt or lying file is found
+        before training starts, not at its first batch); ValueError naming the file."""
+        for i in range(self.num_episodes):
+            self.episode(i)
 
     @property
     def num_episodes(self) -> int:

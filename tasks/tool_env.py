@@ -157,7 +157,11 @@ class ToolEnv(gym.Env):
     # --- internals -----------------------------------------------------------------------------
     def _command(self, action) -> tuple[np.ndarray, bool]:
         """Validate and clip an action; -> (6-vector delta per inner step, whether clipped)."""
-        a = np.asarray(action, dtype=np.float64)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "iuf":   # bools, complex numbers, strings, objects: not an action
+            raise TypeError(f"{self.task_name}: action must be real numbers (an int or float array), got "
+                            f"dtype {raw.dtype} ({action!r:.80})")
+        a = raw.astype(np.float64)
         if a.shape != (len(self.action_dims),):
             raise ValueError(f"{self.task_name}: action must have shape ({len(self.action_dims)},) "
                              f"(components {self.action_dims} of [dx, dy, dz, rx, ry, rz]), got {a.shape}")

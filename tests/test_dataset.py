@@ -129,3 +129,86 @@ def test_refuses_wrong_shapes(tmp_path):
     np.savez(f, **arrays)
     with pytest.raises(ValueError, match="'pivot' has shape"):
         DemoDataset(tmp_path).episode(0)
+
+
+def _one_episode_folder(tmp_path, rng, n=2):
+    w = DatasetWriter(tmp_path, "T", CLASSES, [0], {"dof": 3})
+    for seed in range(n):
+        w.add_episode(seed, _steps(rng))
+    return tmp_path / "manifest.json", json.loads((tmp_path / "manifest.json").read_text())
+
+
+def test_manifests_that_lie_are_refused_at_open(tmp_path):
+    """Duplicate entries, paths out of the folder (../, absolute, sub-folders), non-integer seeds
+    and empty episodes are refused when the dataset is opened, naming the manifest."""
+    manifest, good = _one_episode_folder(tmp_path, np.random.default_rng(5))
+    first = good["episodes"][0]
+    lies = [
+        ([first, first], "repeats file"),
+        ([first, {**good["episodes"][1], "seed": first["seed"]}], "repeats seed"),
+        ([{**first, "file": "../episode_00000.npz"}], "not a file inside the dataset folder"),
+        ([{**first, "file": str(tmp_path / "episode_00000.npz")}], "not a file inside the dataset folder"),
+        ([{**first, "file": "sub/episode_00000.npz"}], "not a file inside the dataset folder"),
+        ([{**first, "seed": "0"}], "not an integer"),
+        ([{**first, "steps": 0}], "has 0 steps"),
+        ([{"file": first["file"]}], "must have 'file', 'seed' and 'steps'"),
+    ]
+    for episodes, pattern in lies:
+        manifest.write_text(json.dumps({**good, "episodes": episodes}))
+        with pytest.raises(ValueError, match=pattern) as e:
+            DemoDataset(tmp_path)
+        assert "manifest.json" in str(e.value)
+
+
+@pytest.mark.parametrize("key,change", [
+    ("state", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 1, np.nan, a)),
+    ("reward", lambda a: np.full_like(a, np.inf)),
+    ("action_commanded", lambda a: np.where(np.arange(a.size).reshape(a.shape) == 0, np.nan, a)),
+    ("tool_pose", lambda a: a * np.float32(1.5)),                                  # a scaled pose
+    ("tool_pose", lambda a: np.concatenate([a[:, :3], a[:, 3:] + 0.1], 1)),         # not homogeneous
+])
+def test_episodes_that_lie_are_found_by_the_integrity_pass(tmp_path, key, change):
+    """NaN or inf anywhere, a scaled or non-homogeneous tool pose: verify() (run before training)
+    names the file; the untouched episode reads fine."""
+    _one_episode_folder(tmp_path, np.random.default_rng(6))
+    f = tmp_path / "episode_00001.npz"
+    with np.load(f) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays[key] = change(arrays[key])
+    np.savez_compressed(f, **arrays)
+    ds = DemoDataset(tmp_path)
+    ds.episode(0)
+    with pytest.raises(ValueError, match="episode_00001.npz") as e:
+        ds.verify()
+    assert key in str(e.value)
+
+
+def test_continuing_a_dataset_with_another_task_config_is_refused(tmp_path):
+    """A resumed generation with other task settings would mix episodes of two configs: refused,
+    naming the differing keys; the manifest records the config's hash."""
+    _, good = _one_episode_folder(tmp_path, np.random.default_rng(7), n=1)
+    assert len(good["config_hash"]) == 16
+    with pytest.raises(ValueError, match=r"another task config \(differs in \['dof'\]\)"):
+        DatasetWriter(tmp_path, "T", CLASSES, [0], {"dof": 6})
+    DatasetWriter(tmp_path, "T", CLASSES, [0], {"dof": 3})           # the same settings continue
+
+
+def test_loaders_survive_random_and_truncated_bytes(tmp_path):
+    """Fuzz (bounded: 40 inputs per loader, a few seconds): random bytes and truncations of valid
+    files give a ValueError naming the file, never another exception or a crash."""
+    from tasks.dataset import read_manifest
+
+    _one_episode_folder(tmp_path, np.random.default_rng(8), n=1)
+    rng = np.random.default_rng(9)
+    valid = {name: (tmp_path / name).read_bytes() for name in ("manifest.json", "episode_00000.npz")}
+    for name, data in valid.items():
+        cases = [rng.bytes(int(rng.integers(0, 4096))) for _ in range(20)]
+        cases += [data[:int(rng.integers(0, len(data)))] for _ in range(20)]
+        for blob in cases:
+            (tmp_path / name).write_bytes(blob)
+            with pytest.raises(ValueError, match=name):
+                if name == "manifest.json":
+                    read_manifest(str(tmp_path))
+                else:
+                    DemoDataset(tmp_path).episode(0)
+        (tmp_path / name).write_bytes(data)

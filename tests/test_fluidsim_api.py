@@ -204,13 +204,32 @@ def test_worlds_of_one_capacity_share_fields_safely(world):
     instead of silently showing the other scene, and works again after clear()."""
     world.clear()
     world.add_tool(BoxContainer(0.1, 0.1, 0.2), make_pose())
+    world.add_ball(0.02, 0.5, (0.0, 0.3, 0.0))
     other = World()
     other.add_fluid_block((-0.02, 0.05, -0.02), (0.02, 0.09, 0.02))
-    with pytest.raises(RuntimeError, match="another World"):
-        world.step()
+    stale_queries = [world.step, world.particle_positions, lambda: world.add_particles(np.zeros((1, 3))),
+                     lambda: world.tool_sdf(0, np.zeros((2, 3))), lambda: world.has_ball, world.ball_position,
+                     world.ball_velocity, lambda: world.tool_pose(0), lambda: world.particles_inside(0),
+                     lambda: world.set_tool_pose(0, make_pose()), lambda: world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1))]
+    for query in stale_queries:
+        with pytest.raises(RuntimeError, match="another World.*own process"):
+            query()
     world.clear()
     world.step()
     assert world.num_particles == 0
+
+
+def test_fluid_block_spacing_and_size_are_checked_before_building(world):
+    """A zero, negative or non-finite spacing is refused, and a lattice larger than the capacity
+    left is refused before it is built (a spacing of 1e-5 m over 0.1 m would be 1e12 points)."""
+    world.clear()
+    for bad in (0, 0.0, -0.01, float("nan"), float("inf"), True, "0.01"):
+        with pytest.raises(ValueError, match="spacing must be a positive finite number"):
+            world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=bad)
+    with pytest.raises(ValueError, match=r"1e\+12 particles, more than the \d+ left of SimConfig.max_particles"):
+        world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=1e-5)
+    assert world.num_particles == 0
+    assert world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=0.02) == 125
 
 
 def test_several_meshes_get_their_own_voxels(world, rng):

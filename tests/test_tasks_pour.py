@@ -93,12 +93,15 @@ def test_6d_start_pose_is_random_and_legal():
 
 # --- actions -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("bad", [np.zeros(2), np.zeros(6), np.array([0.0, np.nan, 0.0]),
-                                 np.array([np.inf, 0.0, 0.0]), [[0.0, 0.0, 0.0]]])
+                                 np.array([np.inf, 0.0, 0.0]), [[0.0, 0.0, 0.0]], ["0.001", "0", "0"],
+                                 np.array([1e-3 + 1e-3j, 0, 0]), [True, False, True], [None, 0.0, 0.0]])
 def test_bad_action_raises_and_leaves_state(bad):
+    """Wrong shapes, NaN, inf, numeric strings, complex numbers, bools and None are refused with
+    the state unchanged."""
     env = env_for("PourWater-3D", **SHORT)
     env.reset(seed=1)
     before = snapshot(env)
-    with pytest.raises(ValueError):
+    with pytest.raises((ValueError, TypeError)):
         env.step(bad)
     after = snapshot(env)
     assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1]) and before[2] == after[2]
@@ -289,3 +292,22 @@ def test_demo_cli_writes_an_overlaid_video(tmp_path):
         assert len(videos) == 1
         counts[flag] = magenta_pixels(str(videos[0]))
     assert counts["--overlay"] > counts[""] + 20
+
+
+@pytest.mark.parametrize("task", ["PourWater-3D", "PourWater-6D"])
+def test_particles_stay_in_the_world_box_at_the_action_bounds(task):
+    """Actions at their bounds, signs drawn at random (the cup shaken, tilted and pressed to the
+    floor): after every env step no particle is below the floor or outside the world box."""
+    env = env_for(task, **{**SMALL, "horizon": 60})
+    env.reset(seed=3)
+    world = env.unwrapped.world
+    lo, hi = np.asarray(world.cfg.domain_lo), np.asarray(world.cfg.domain_hi)
+    bound = np.asarray(env.unwrapped.spec_info["action_high"])
+    rng = np.random.default_rng(0)
+    for step in range(60):
+        _, _, _, truncated, _ = env.step(bound * rng.choice([-1.0, 1.0], size=bound.shape))
+        pos = world.particle_positions()
+        assert pos[:, 1].min() >= 0.0, (step, float(pos[:, 1].min()))
+        assert np.all(pos >= lo) and np.all(pos <= hi), step
+        if truncated:
+            break

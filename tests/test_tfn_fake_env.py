@@ -124,6 +124,12 @@ def generate(task: str, num_episodes: int, out_dir: str, seed: int, **overrides)
     return out_dir
 
 
+from tfn.rollout import register_env_factory, register_generator  # noqa: E402
+
+register_env_factory("fake", make)      # eval.env_factory: fake
+register_generator("fake", generate)    # data.generator: fake
+
+
 def test_fake_demonstrator_succeeds():
     env = make("FakePlace-3D")
     ok = 0

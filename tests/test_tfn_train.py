@@ -1,6 +1,7 @@
 """tfn.train / tfn.evaluate end to end on the fake task; config and checkpoint errors; resume."""
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -9,6 +10,7 @@ import yaml
 
 from tfn import checkpoint
 from tfn import evaluate as tfn_evaluate
+from tfn import rollout as tfn_rollout
 from tfn import train as tfn_train
 from tfn.config import load_config
 from tfn.policies import TaskSpec
@@ -20,9 +22,9 @@ def _config(tmp_path, run="run", **train):
     cfg = {
         "task": "FakePlace-3D", "protocol": "test", "run_dir": str(tmp_path / run),
         "policy": {"max_points": 64, "neighbors1": 8, "neighbors2": 8},
-        "data": {"path": str(tmp_path / "data"), "num_demos": 3, "generator": "test_tfn_fake_env:generate"},
+        "data": {"path": str(tmp_path / "data"), "num_demos": 3, "generator": "fake"},
         "train": {"epochs": 2, "batch_size": 16, "progress": False, **train},
-        "eval": {"every_epochs": 1, "episodes": 2, "env_factory": "test_tfn_fake_env:make"},
+        "eval": {"every_epochs": 1, "episodes": 2, "env_factory": "fake"},
     }
     path = tmp_path / f"{run}.yaml"
     path.write_text(yaml.safe_dump(cfg))
@@ -101,7 +103,7 @@ def test_checkpoint_errors(tmp_path):
     payload["config"]["policy"]["method"] = "directvector"
     payload.pop("path")
     torch.save(payload, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="another architecture"):
+    with pytest.raises(ValueError, match="other.pt: weights do not fit method .directvector.*another method or architecture"):
         checkpoint.load_policy(str(tmp_path / "other.pt"))
     torch.save({"format": "something"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a tfn-checkpoint"):
@@ -109,6 +111,83 @@ def test_checkpoint_errors(tmp_path):
     # a run directory refuses a different config
     with pytest.raises(ValueError, match="another config"):
         tfn_train.main(["--config", _config(tmp_path, epochs=1), "policy.dropout=0.1"])
+
+
+def test_a_checkpoint_never_selects_code(tmp_path):
+    """A checkpoint whose config names code ("os:system", with a shell command as its task) is
+    refused by evaluation and by the visualizer before anything runs; configs say the same at
+    load; the legacy default "tasks:make" still reads as "tasks"; a random-bytes checkpoint's
+    error does not pass on torch's advice to load it with weights_only=False."""
+    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    payload = checkpoint.load_raw(str(tmp_path / "run" / "best.pt"))
+    payload.pop("path")
+    marker = tmp_path / "pwned"
+    for key in (("eval", "env_factory"), ("data", "generator")):
+        hostile = json.loads(json.dumps(payload["config"]))
+        hostile[key[0]][key[1]] = "os:system"
+        bad = dict(payload, config=hostile, task=f"touch {marker}")
+        torch.save(bad, tmp_path / "hostile.pt")
+        with pytest.raises(ValueError, match="never name code"):
+            tfn_evaluate.evaluate(str(tmp_path / "hostile.pt"), episodes=1)
+        assert not marker.exists()
+    from tools import flowviz
+    with pytest.raises((ValueError, flowviz.FlowvizError), match="never name code"):
+        flowviz.PolicyRollout(str(tmp_path / "hostile.pt"), None)
+    assert not marker.exists()
+    with pytest.raises(ValueError, match="never name code"):
+        load_config(None, ["eval.env_factory=os:system"])
+    with pytest.raises(ValueError, match="unknown env factory 'nobody'"):
+        tfn_rollout.make_env("nobody", "PourWater-3D")
+    assert load_config(None, ["eval.env_factory=tasks:make"]).eval.env_factory == "tasks"
+    (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(ValueError) as info:
+        checkpoint.load_raw(str(tmp_path / "random.pt"))
+    assert "random.pt" in str(info.value) and "weights_only=False" not in str(info.value)
+
+
+def test_config_values_are_checked_when_loaded():
+    """Values out of range fail at load with the key and the value, before any work; a number
+    that YAML 1.1 reads as text ("1e-4") is still a number."""
+    for item, pattern in (("eval.every_epochs=0", "'eval.every_epochs' must be at least 1, got 0"),
+                          ("policy.max_points=-5", "'policy.max_points' must be at least 16, got -5"),
+                          ("data.num_demos=-1", "'data.num_demos' must be at least 1, got -1"),
+                          ("train.lr=-1", "'train.lr' must be in"), ("policy.dropout=1.0", "'policy.dropout'"),
+                          ("policy.neighbors1=300", "'policy.neighbors1' must be in \\[1, 255\\]"),
+                          ("train.lr=nan", "'train.lr'")):
+        with pytest.raises(ValueError, match=pattern):
+            load_config(None, [item])
+    from tfn.config import config_from_dict
+    assert config_from_dict({"train": {"lr": "1e-4"}}).train.lr == 1e-4
+    with pytest.raises(ValueError, match="'train.lr' must be float"):
+        config_from_dict({"train": {"lr": "fast"}})
+
+
+def test_resumes_refuse_what_does_not_belong(tmp_path):
+    """A latest.pt made under another config (another task, method or setting) is refused with
+    its file and the differing keys; one without optimizer state likewise; a truncated
+    summary.json / demonstrator.json is reported by name, and written atomically otherwise."""
+    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    run = tmp_path / "run"
+    latest = checkpoint.load_raw(str(run / "latest.pt"))
+    latest.pop("path")
+    foreign = json.loads(json.dumps(latest["config"]))
+    foreign["policy"]["dropout"] = 0.25
+    torch.save(dict(latest, config=foreign), run / "latest.pt")
+    with pytest.raises(ValueError, match=r"latest.pt: this checkpoint was made by a run with another config "
+                                         r"\(differs in \['policy.dropout'\]\)"):
+        tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    no_optimizer = {k: v for k, v in latest.items() if k != "optimizer"}
+    torch.save(no_optimizer, run / "latest.pt")
+    with pytest.raises(ValueError, match=r"latest.pt: not a resumable checkpoint \(it lacks \['optimizer'\]\)"):
+        tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    torch.save(latest, run / "latest.pt")
+    (run / "demonstrator.json").write_text('{"seeds": [1')
+    with pytest.raises(ValueError, match="demonstrator.json: not valid JSON"):
+        tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    (run / "demonstrator.json").unlink()
+    assert tfn_train.main(["--config", _config(tmp_path, epochs=1)]) == 0
+    assert json.loads((run / "summary.json").read_text())["epochs"] == 1
+    assert not [p.name for p in run.iterdir() if ".tmp" in p.name]
 
 
 def test_dataset_with_other_classes_is_refused(tmp_path):

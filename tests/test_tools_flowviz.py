@@ -154,7 +154,7 @@ def test_no_display_without_file_outputs(dataset, capsys, monkeypatch):
 
 
 # --- checkpoints (needs tfn) ---------------------------------------------------------------------
-def _checkpoint(path, task, class_names, factory="tasks:make", method="toolflownet"):
+def _checkpoint(path, task, class_names, factory="tasks", method="toolflownet"):
     torch = pytest.importorskip("torch")
     from tfn import checkpoint
     from tfn.config import Config, config_to_dict
@@ -198,7 +198,7 @@ def test_missing_checkpoint(dataset, tmp_path, capsys):
 def test_live_rollout_of_a_policy(tmp_path, capsys):
     """A live rollout through the task API (the fake task of the tfn tests, no simulator)."""
     pytest.importorskip("test_tfn_fake_env")
-    ckpt = _checkpoint(tmp_path / "fake.pt", "FakePlace-3D", ["tool", "target"], "test_tfn_fake_env:make")
+    ckpt = _checkpoint(tmp_path / "fake.pt", "FakePlace-3D", ["tool", "target"], "fake")
     code, out, err = _run(capsys, "--checkpoint", ckpt, "--seed", 4, "--step", 2, "--html", tmp_path / "r.html",
                           "--ply", tmp_path / "r.ply", "--scale", 50)
     assert code == 0, err

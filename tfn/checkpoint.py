@@ -56,7 +56,12 @@ def load_raw(path: str) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise ValueError(f"{path}: not a loadable tfn checkpoint ({type(e).__name__}: {e})") from None
+        # torch's own message suggests weights_only=False, which runs whatever the file holds: an
+        # untrusted file must never be loaded that way, so only its first line is passed on
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        detail = "" if "weights_only" in first or not first else f": {first[:200]}"
+        raise ValueError(f"{path}: not a loadable tfn checkpoint ({type(e).__name__}{detail}); checkpoints "
+                         "are read as tensors and builtins only, never as arbitrary pickled objects") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a {FORMAT} file")
     if payload.get("version") != VERSION:
@@ -67,6 +72,17 @@ def load_raw(path: str) -> dict:
 
 def _plain(v):
     return v if isinstance(v, str) else [x if isinstance(x, str) else int(x) for x in v]
+
+
+def load_weights(policy: Policy, payload: dict) -> None:
+    """Load a checkpoint's weights into `policy`; ValueError naming the file if they do not fit."""
+    if not isinstance(payload.get("model"), dict):
+        raise ValueError(f"{payload['path']}: the checkpoint has no model weights")
+    try:
+        policy.load_state_dict(payload["model"])
+    except RuntimeError as e:
+        raise ValueError(f"{payload['path']}: weights do not fit method {policy.method_name!r} with this "
+                         f"config (another method or architecture?): {str(e).splitlines()[0]}") from None
 
 
 def load_policy(path: str, expect: TaskSpec | None = None) -> tuple[Policy, dict]:
@@ -81,10 +97,6 @@ def load_policy(path: str, expect: TaskSpec | None = None) -> tuple[Policy, dict
             raise ValueError(f"{payload['path']}: checkpoint is for task {spec} but the env is {expect} "
                              f"(differs in {mismatch})")
     policy = build_policy(cfg.policy, spec)
-    try:
-        policy.load_state_dict(payload["model"])
-    except RuntimeError as e:
-        raise ValueError(f"{payload['path']}: weights do not fit method {cfg.policy.method!r} with this "
-                         f"config (another architecture?): {str(e).splitlines()[0]}") from None
+    load_weights(policy, payload)
     policy.eval()
     return policy, payload

@@ -7,6 +7,7 @@ errors that list the valid ones. Every run saves its resolved config, which repr
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 
@@ -14,6 +15,7 @@ import yaml
 
 from .hardware import PRECISIONS
 from .policies import PolicyConfig
+from .rollout import check_registry_name
 
 
 @dataclass
@@ -21,7 +23,7 @@ class DataConfig:
     path: str = "data/PourWater-3D"      # dataset folder (tasks.dataset format); generated if missing
     num_demos: int = 100                 # kept demonstrations to train on (the first ones)
     generate_seed: int = 0               # seed handed to the generator
-    generator: str = "tasks:generate_dataset"   # "module:function", see tfn.train.ensure_dataset
+    generator: str = "tasks"             # a registered generator (tfn.rollout.GENERATORS), never code
     task_overrides: dict = field(default_factory=dict)   # task options, for generator and env alike
 
 
@@ -43,7 +45,7 @@ class EvalConfig:
     every_epochs: int = 25
     episodes: int = 25
     seed_start: int = 100000             # held-out seeds seed_start .. seed_start + episodes - 1
-    env_factory: str = "tasks:make"      # "module:function"(task_name, **task_overrides) -> env
+    env_factory: str = "tasks"           # a registered env factory (tfn.rollout.ENV_FACTORIES), never code
     normalize: bool = True               # also run the demonstrator on the same seeds
     max_steps: int = 0                   # cap per episode (0: until the env ends the episode)
 
@@ -64,6 +66,12 @@ def _coerce(value, typ, where: str):
     origin = typing.get_origin(typ) or typ
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if typ is float and isinstance(value, str):
+        # YAML 1.1 reads "1e-4" (no dot) as a string: a number written as text is still a number
+        try:
+            return float(value)
+        except ValueError:
+            pass
     if origin in (dict, list) and isinstance(value, origin):
         return value
     if typ in (int, float, str, bool) and type(value) is typ:
@@ -85,6 +93,29 @@ def _fill(obj, values: dict, prefix: str = "") -> None:
             _fill(current, value, where + ".")
         else:
             setattr(obj, key, _coerce(value, hints[key], where))
+
+
+# (low, high) per numeric key, inclusive; None: unbounded. Checked when a config is loaded.
+RANGES = {
+    "policy.max_points": (16, None), "policy.neighbors1": (1, 255), "policy.neighbors2": (1, 255),
+    "policy.radius1": (1e-6, None), "policy.radius2": (1e-6, None), "policy.ratio1": (1e-6, 1.0),
+    "policy.ratio2": (1e-6, 1.0), "policy.dropout": (0.0, 0.999), "policy.target_scale": (1e-9, None),
+    "policy.consistency_weight": (0.0, None), "policy.min_tool_points": (3, None),
+    "data.num_demos": (1, None), "data.generate_seed": (0, None),
+    "train.epochs": (1, None), "train.batch_size": (1, None), "train.lr": (1e-12, 10.0), "train.seed": (0, None),
+    "train.threads": (0, 4096),
+    "eval.every_epochs": (1, None), "eval.episodes": (0, None), "eval.seed_start": (0, None),
+    "eval.max_steps": (0, None),
+}
+
+
+def _check_ranges(cfg: "Config") -> None:
+    for key, (low, high) in RANGES.items():
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
+            bounds = f"at least {low}" if high is None else f"in [{low}, {high}]"
+            raise ValueError(f"config key '{key}' must be {bounds}, got {value!r}")
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -109,6 +140,9 @@ def config_from_dict(values: dict) -> Config:
         raise ValueError("config key 'policy.bf16' was replaced by 'policy.precision': auto (bf16 where the "
                          "hardware has it, else fp32), fp32 or bf16")
     _fill(cfg, values or {})
+    _check_ranges(cfg)
+    cfg.data.generator = check_registry_name(cfg.data.generator, "data.generator")
+    cfg.eval.env_factory = check_registry_name(cfg.eval.env_factory, "eval.env_factory")
     if cfg.policy.precision not in PRECISIONS:
         raise ValueError(f"config key 'policy.precision' must be one of {list(PRECISIONS)}, "
                          f"got {cfg.policy.precision!r}")

@@ -1,26 +1,85 @@
 """Closed-loop evaluation through the task API: `env.reset(seed=s)`, `env.step(a)`, `info["success"]`.
 
-The env is made by a factory "module:function" (default `tasks:make`) called as
+The env is made by a registered factory (default "tasks": `tasks.make`) called as
 `factory(task_name, **task_overrides)`. An episode ends when the env says terminated or truncated
 (or after `max_steps` when given); its success is `info["success"]` of the last step.
+
+Trust model: configs, checkpoints and datasets are data, and data never selects code. They name
+an env factory or a dataset generator by a registered name; the code behind a name is whatever
+the running program registered (`register_env_factory`, `register_generator`), the project's
+own "tasks" by default. A name nobody registered is refused, whatever the file says.
 """
 from __future__ import annotations
 
-import importlib
+import re
 from typing import Callable, Sequence
 
 import numpy as np
 
 
-def resolve(path: str):
-    """"package.module:attr" -> the object."""
-    if ":" not in path:
-        raise ValueError(f"expected 'module:function', got {path!r}")
-    module, attr = path.split(":", 1)
-    try:
-        return getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as e:
-        raise ImportError(f"cannot load {path!r}: {e}") from e
+def _tasks_make(task: str, **kwargs):
+    import tasks
+
+    return tasks.make(task, **kwargs)
+
+
+def _tasks_generate(task: str, num_episodes: int, out_dir: str, seed: int = 0, **overrides):
+    import tasks
+
+    return tasks.generate_dataset(task, num_episodes, out_dir, seed, **overrides)
+
+
+ENV_FACTORIES: dict[str, Callable] = {"tasks": _tasks_make}
+"""name -> factory(task_name, **task_overrides) -> env."""
+GENERATORS: dict[str, Callable] = {"tasks": _tasks_generate}
+"""name -> generator(task_name, num_episodes, out_dir, seed, **task_overrides) (tfn.train.ensure_dataset)."""
+LEGACY_NAMES = {"tasks:make": "tasks", "tasks:generate_dataset": "tasks"}
+"""The "module:function" defaults that older configs and checkpoints hold, read as "tasks"."""
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")
+
+
+def check_registry_name(value, where: str) -> str:
+    """A config value that names a registered factory -> the name (legacy defaults mapped); a value
+    that is not a plain name (e.g. "os:system") is refused."""
+    value = LEGACY_NAMES.get(value, value)
+    if not isinstance(value, str) or not _NAME.fullmatch(value):
+        raise ValueError(f"config key '{where}' must name a registered factory (e.g. 'tasks'), got {value!r}: "
+                         "configs and checkpoints never name code; register your own with "
+                         "tfn.rollout.register_env_factory / register_generator in your program")
+    return value
+
+
+def _register(table: dict, kind: str, name: str, fn: Callable) -> None:
+    check_registry_name(name, kind)
+    if not callable(fn):
+        raise TypeError(f"{kind} {name!r} must be callable, got {type(fn).__name__}")
+    table[name] = fn
+
+
+def register_env_factory(name: str, factory: Callable) -> None:
+    """Make `factory(task_name, **task_overrides) -> env` available as eval.env_factory = name."""
+    _register(ENV_FACTORIES, "env factory", name, factory)
+
+
+def register_generator(name: str, generator: Callable) -> None:
+    """Make `generator(task, num_episodes, out_dir, seed, **overrides)` available as data.generator = name."""
+    _register(GENERATORS, "generator", name, generator)
+
+
+def _lookup(table: dict, kind: str, name: str) -> Callable:
+    name = check_registry_name(name, kind)
+    if name not in table:
+        raise ValueError(f"unknown {kind} {name!r}; registered: {', '.join(sorted(table))} (register it in "
+                         f"your program first)")
+    return table[name]
+
+
+def env_factory(name: str) -> Callable:
+    return _lookup(ENV_FACTORIES, "env factory", name)
+
+
+def generator(name: str) -> Callable:
+    return _lookup(GENERATORS, "generator", name)
 
 
 def spec_field(spec_info, key: str):
@@ -31,7 +90,8 @@ def spec_field(spec_info, key: str):
 
 
 def make_env(factory: str, task: str, overrides: dict | None = None, **extra):
-    return resolve(factory)(task, **dict(overrides or {}), **extra)
+    """The env of `task` from the registered factory named `factory`."""
+    return env_factory(factory)(task, **dict(overrides or {}), **extra)
 
 
 def run_episodes(env, act: Callable, seeds: Sequence[int], max_steps: int = 0,

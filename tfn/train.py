@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import random
 import sys
@@ -27,7 +28,7 @@ from .data import FlowDataset, collate, to_device
 from .hardware import cpu_model
 from .policies import TaskSpec, build_policy
 from .perf import tune_malloc
-from .rollout import make_env, resolve, run_episodes, spec_field, success_rate
+from .rollout import generator, make_env, run_episodes, spec_field, success_rate
 
 
 def ensure_dataset(cfg: Config):
@@ -43,13 +44,14 @@ def ensure_dataset(cfg: Config):
     if os.path.isfile(os.path.join(path, "manifest.json")):
         have = DemoDataset(path, task=cfg.task).num_episodes
     if have < cfg.data.num_demos:
-        generator = resolve(cfg.data.generator)
+        generate = generator(cfg.data.generator)
         print(f"[tfn.train] generating {cfg.data.num_demos} demonstrations of {cfg.task} into {path} "
               f"({have} present)", file=sys.stderr)
-        generator(cfg.task, cfg.data.num_demos, path, cfg.data.generate_seed, **cfg.data.task_overrides)
+        generate(cfg.task, cfg.data.num_demos, path, cfg.data.generate_seed, **cfg.data.task_overrides)
     demos = DemoDataset(path, task=cfg.task)
     if demos.num_episodes < cfg.data.num_demos:
         raise ValueError(f"{path}: has {demos.num_episodes} episodes, the config asks for {cfg.data.num_demos}")
+    demos.verify()
     return demos
 
 
@@ -72,10 +74,50 @@ def _check_same_observation(env_config, demos, path: str) -> None:
                          f"(delete the folder, or set data.path to a new one)")
 
 
+def write_atomic(path: str, data: bytes) -> None:
+    """Write `data` to `path` atomically (a temporary file renamed onto it): a reader never sees a
+    half-written file, whenever the writer is killed."""
+    from tasks.dataset import atomic_write
+
+    atomic_write(path, lambda f: f.write(data))
+
+
+def write_json(path: str, obj, **dump_options) -> None:
+    write_atomic(path, json.dumps(obj, **dump_options).encode())
+
+
+def differing_keys(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested mappings."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [prefix.rstrip(".") or "(root)"] if a != b else []
+    out = []
+    for key in sorted(set(a) | set(b), key=str):
+        out += differing_keys(a.get(key), b.get(key), f"{prefix}{key}.")
+    return out
+
+
+def read_json(path: str):
+    """The JSON at `path`; ValueError naming the file when it is not valid JSON."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e}); delete it to have it rewritten") from None
+
+
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def _metrics_epoch(line: str) -> float:
+    """The epoch of a metrics.jsonl line; inf for a line that is not a record (the torn last line
+    of a run killed while appending), so that resuming drops it."""
+    try:
+        return int(json.loads(line)["epoch"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        return math.inf
 
 
 class Workspace:
@@ -116,14 +158,17 @@ class Workspace:
     def _check_or_write_config(self) -> None:
         path = os.path.join(self.run_dir, "config.yaml")
         if os.path.isfile(path) and os.path.isfile(os.path.join(self.run_dir, "latest.pt")):
-            with open(path) as f:
-                old = yaml.safe_load(f)
+            try:
+                with open(path) as f:
+                    old = yaml.safe_load(f)
+            except yaml.YAMLError as e:
+                raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+            if not isinstance(old, dict):
+                raise ValueError(f"{path}: not a config mapping; use another run_dir")
             if old != self.config_dict:
-                diff = sorted(k for k in set(old) | set(self.config_dict) if old.get(k) != self.config_dict.get(k))
                 raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
-                                 f"{diff}); use another run_dir")
-        with open(path, "w") as f:
-            yaml.safe_dump(self.config_dict, f, sort_keys=False)
+                                 f"{differing_keys(old, self.config_dict)}); use another run_dir")
+        write_atomic(path, yaml.safe_dump(self.config_dict, sort_keys=False).encode())
 
     def _log(self, record: dict) -> None:
         with open(os.path.join(self.run_dir, "metrics.jsonl"), "a") as f:
@@ -135,8 +180,18 @@ class Workspace:
             open(os.path.join(self.run_dir, "metrics.jsonl"), "w").close()
             return
         payload = checkpoint.load_raw(path)
-        self.policy.load_state_dict(payload["model"])
-        self.optimizer.load_state_dict(payload["optimizer"])
+        missing = [k for k in ("model", "optimizer", "epoch", "history", "best_success", "rng", "config")
+                   if k not in payload]
+        if missing:
+            raise ValueError(f"{path}: not a resumable checkpoint (it lacks {missing}); use another run_dir")
+        if payload["config"] != self.config_dict:
+            raise ValueError(f"{path}: this checkpoint was made by a run with another config (differs in "
+                             f"{differing_keys(payload['config'], self.config_dict)}); use another run_dir")
+        checkpoint.load_weights(self.policy, payload)
+        try:
+            self.optimizer.load_state_dict(payload["optimizer"])
+        except (ValueError, KeyError, RuntimeError) as e:
+            raise ValueError(f"{path}: its optimizer state does not fit this model ({e})") from None
         self.epoch = int(payload["epoch"])
         self.history = list(payload["history"])
         self.best_success = float(payload["best_success"])
@@ -145,9 +200,8 @@ class Workspace:
         metrics = os.path.join(self.run_dir, "metrics.jsonl")
         if os.path.isfile(metrics):
             with open(metrics) as f:
-                lines = [ln for ln in f if ln.strip() and json.loads(ln)["epoch"] <= self.epoch]
-            with open(metrics, "w") as f:
-                f.writelines(lines)
+                lines = [ln for ln in f if ln.strip() and _metrics_epoch(ln) <= self.epoch]
+            write_atomic(metrics, "".join(lines).encode())
         print(f"[tfn.train] resumed {self.run_dir} at epoch {self.epoch}", file=sys.stderr)
 
     def _save(self, name: str, **extra) -> None:
@@ -169,16 +223,14 @@ class Workspace:
             return None
         path = os.path.join(self.run_dir, "demonstrator.json")
         if os.path.isfile(path):
-            with open(path) as f:
-                cached = json.load(f)
-            if cached["seeds"] == self.eval_seeds:
+            cached = read_json(path)
+            if isinstance(cached, dict) and cached.get("seeds") == self.eval_seeds:
                 return cached["success"]
         env = self._env()
         demo = env.unwrapped.demonstrator()
         results = run_episodes(env, demo, self.eval_seeds, self.cfg.eval.max_steps, progress=self.cfg.train.progress)
         out = {"seeds": self.eval_seeds, "success": success_rate(results), "episodes": results}
-        with open(path, "w") as f:
-            json.dump(out, f)
+        write_json(path, out)
         env.close()
         return out["success"]
 
@@ -236,8 +288,7 @@ class Workspace:
             self._save("latest.pt", epoch=self.epoch, optimizer=self.optimizer.state_dict(),
                        history=self.history, best_success=self.best_success, rng=checkpoint.rng_state())
         summary = self.summary(demo_success, time.time() - t_start)
-        with open(os.path.join(self.run_dir, "summary.json"), "w") as f:
-            json.dump(summary, f, indent=1)
+        write_json(os.path.join(self.run_dir, "summary.json"), summary, indent=1)
         return summary
 
     def summary(self, demo_success, wall_s: float) -> dict:
@@ -284,8 +335,7 @@ def run_all_seeds(cfg: Config) -> dict:
                "mean_success": float(np.mean(curve)), "mean_normalized_success": norm(float(np.mean(curve))),
                "per_seed_best_success": per_seed_best, "best_success_stderr": stderr,
                "runs": [r["run_dir"] for r in runs]}
-    with open(os.path.join(cfg.run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    write_json(os.path.join(cfg.run_dir, "summary.json"), summary, indent=1)
     return summary
 
 

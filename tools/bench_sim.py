@@ -1,8 +1,8 @@
 """Simulator throughput: a moving, tilting container of water at 2k, 5k and 10k particles.
 
 Reports particle-substeps per second, seconds per env step (8 inner steps), the fixed cost of an
-env step (the scene with ~100 particles: launches and thread-pool dispatches), the Taichi thread
-count used, the time of a new world's first step in a fresh process (cold: empty Taichi cache;
+env step (the scene with ~100 particles: launches; it runs its loops on one thread, see
+SimConfig.serial_max_particles), the Taichi thread count used, the time of a new world's first step in a fresh process (cold: empty Taichi cache;
 warm: cache filled) and a per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
 """
 from __future__ import annotations
@@ -148,6 +148,7 @@ def run(args) -> dict:
     results["seconds_per_env_step_fixed"], _ = time_env_steps(world, i, cup, steps)
     print(f"fixed cost per env step (the scene with {n} particles): {results['seconds_per_env_step_fixed']:.4f} s")
     results["taichi_cpu_threads"] = cpu_threads()
+    results["serial_max_particles"] = world.cfg.serial_max_particles
     results["profile_5k"] = stage_profile()
     print("profile at 5k (fraction of solver time):", json.dumps(results["profile_5k"]))
     if not args.no_compile:

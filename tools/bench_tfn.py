@@ -82,12 +82,13 @@ def _policy(n_points: int, k: int, precision: str, compile_: bool):
 
 def time_train_step(n_points: int, k: int, batch: int, steps: int, precision: str = "auto",
                     compile_: bool = False, cached_plan: bool = True) -> float:
-    """Median seconds of a training step after one warm-up step."""
+    """Median seconds of a training step after the warm-up steps."""
     return _train_step_times(n_points, k, batch, steps, precision, compile_, cached_plan)[0]
 
 
 def _train_step_times(n_points, k, batch, steps, precision="auto", compile_=False, cached_plan=True):
-    """-> (median, best) seconds of `steps` training steps after one warm-up step."""
+    """-> (median, best) seconds of `steps` training steps after two warm-up steps (the first two
+    steps fault in the process's working set: activations, gradients, Adam's state)."""
     policy, cfg = _policy(n_points, k, precision, compile_)
     data = _samples(n_points, batch, cfg)
     if not cached_plan:
@@ -95,14 +96,14 @@ def _train_step_times(n_points, k, batch, steps, precision="auto", compile_=Fals
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     policy.train()
     times = []
-    for i in range(steps + 1):                     # the first step is a warm-up
+    for i in range(steps + 2):                     # the first two steps are the warm-up
         t0 = time.perf_counter()
         loss, _ = policy.compute_loss(data)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times[1:])), float(np.min(times[1:]))
+    return float(np.median(times[2:])), float(np.min(times[2:]))
 
 
 def time_inference(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float, float]:

@@ -216,7 +216,7 @@ class PolicyRollout:
         cfg = config_from_dict(payload["config"])
         try:
             self.env = make_env(cfg.eval.env_factory, payload["task"], cfg.data.task_overrides)
-        except (KeyError, ImportError) as e:
+        except (KeyError, ImportError, ValueError) as e:
             raise FlowvizError(f"{payload['path']}: cannot make the env of task {payload['task']!r} with "
                                f"{cfg.eval.env_factory!r} ({e.args[0] if e.args else e}); pass a checkpoint "
                                "trained on one of those tasks, or --data DIR of this task's demonstrations") from None
