@@ -296,18 +296,21 @@ def test_demo_cli_writes_an_overlaid_video(tmp_path):
 
 @pytest.mark.parametrize("task", ["PourWater-3D", "PourWater-6D"])
 def test_particles_stay_in_the_world_box_at_the_action_bounds(task):
-    """Actions at their bounds, signs drawn at random (the cup shaken, tilted and pressed to the
-    floor): after every env step no particle is below the floor or outside the world box."""
-    env = env_for(task, **{**SMALL, "horizon": 60})
-    env.reset(seed=3)
+    """Actions at their bounds, signs drawn at random and half of the steps pressing down (the cup
+    shaken, tilted and pushed to the floor, seed 1's scene): after every env step no particle is
+    below the floor or outside the world box. Before friction's result was clamped into the box,
+    PourWater-6D put particles 5 mm under the floor at step 46 of this sequence."""
+    env = env_for(task, horizon=60)
+    env.reset(seed=1)
     world = env.unwrapped.world
     lo, hi = np.asarray(world.cfg.domain_lo), np.asarray(world.cfg.domain_hi)
     bound = np.asarray(env.unwrapped.spec_info["action_high"])
-    rng = np.random.default_rng(0)
-    for step in range(60):
-        _, _, _, truncated, _ = env.step(bound * rng.choice([-1.0, 1.0], size=bound.shape))
+    rng = np.random.default_rng(1)
+    for step in range(50):
+        signs = rng.choice([-1.0, 1.0], size=bound.shape)
+        if rng.random() < 0.5:
+            signs[1] = -1.0                                  # dy: down
+        env.step(bound * signs)
         pos = world.particle_positions()
         assert pos[:, 1].min() >= 0.0, (step, float(pos[:, 1].min()))
         assert np.all(pos >= lo) and np.all(pos <= hi), step
-        if truncated:
-            break

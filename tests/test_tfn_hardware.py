@@ -2,6 +2,7 @@
 (a foreign or stale cache entry is rebuilt, never loaded), PyTorch with one warning where nothing
 can be built."""
 import os
+import shutil
 import subprocess
 import sys
 import warnings
@@ -98,11 +99,13 @@ def test_avx512_cap_builds_without_avx512(monkeypatch):
 
     if platform.machine().lower() not in ("x86_64", "amd64"):
         pytest.skip("an x86 build flag")
+    if shutil.which(os.environ.get("CC", "cc")) is None:
+        pytest.skip("no C compiler")
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
     monkeypatch.delenv("ATEN_CPU_CAPABILITY", raising=False)
     first = native.compile_flags()[0]
     assert "-march=native" in first and "-mno-avx512f" in first
-    macros = subprocess.run(["cc", *first, "-dM", "-E", "-x", "c", os.devnull], capture_output=True, text=True)
+    macros = subprocess.run([os.environ.get("CC", "cc"), *first, "-dM", "-E", "-x", "c", os.devnull], capture_output=True, text=True)
     assert macros.returncode == 0 and "__AVX512F__" not in macros.stdout
 
 

@@ -145,6 +145,22 @@ def test_a_checkpoint_never_selects_code(tmp_path):
     assert "random.pt" in str(info.value) and "weights_only=False" not in str(info.value)
 
 
+def test_checkpoint_loader_survives_random_and_truncated_bytes(tmp_path):
+    """Fuzz (bounded: 30 inputs): random bytes and truncations of a valid checkpoint give a
+    ValueError naming the file, never another exception, and never torch's weights_only advice."""
+    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
+    data = (tmp_path / "run" / "best.pt").read_bytes()
+    rng = np.random.default_rng(1)
+    cases = [rng.bytes(int(rng.integers(0, 2048))) for _ in range(10)]
+    cases += [data[:int(rng.integers(0, len(data)))] for _ in range(20)]
+    target = tmp_path / "fuzz.pt"
+    for blob in cases:
+        target.write_bytes(blob)
+        with pytest.raises(ValueError, match="fuzz.pt") as info:
+            checkpoint.load_raw(str(target))
+        assert "weights_only=False" not in str(info.value)
+
+
 def test_config_values_are_checked_when_loaded():
     """Values out of range fail at load with the key and the value, before any work; a number
     that YAML 1.1 reads as text ("1e-4") is still a number."""

@@ -6,8 +6,8 @@ about a third of the training step time here (sys time of page faults). Linux/gl
 elsewhere.
 
 mallopt takes a C int: the trim threshold is the largest one (2 GiB of free heap top before a
-trim). A larger Python int was silently truncated by ctypes to 0 before session 5 (trim on every
-free: 50k-500k page faults per training step).
+trim); a larger Python int would be truncated by ctypes to 0 (a trim on every free: 50k-500k page
+faults per training step).
 """
 from __future__ import annotations
 
