@@ -278,7 +278,7 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
         y = modules.linear_max_over_neighbours(x, w)
         y.backward(grad)
         gx, gw = x.grad.clone(), w.grad.clone()
-        register_kernel = cout == 64 and dtype == torch.bfloat16 and native.linear_max_bf16(
+        register_kernel = cout == 64 and dtype == torch.bfloat16 and native.linear_max(
             x.detach(), native.vnni_pairs(w), 1) is not None            # this CPU has AVX512-BF16
         if register_kernel:      # its argmax is the float32 sums' one: the reference is float32
             x, w, grad = (t.detach().float().requires_grad_(t.requires_grad) for t in (x, w, grad))
@@ -426,13 +426,13 @@ def test_fused_pointnet_inference_is_independent_of_threads():
     args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
             torch.randn(c1 // 2, c2, 2, generator=g).bfloat16(), torch.randn(c2, generator=g),
             torch.randn(c2 // 2, c3, 2, generator=g).bfloat16(), torch.randn(c3, generator=g))
-    outs = [native.pointnet_max_bf16(*args, threads=t) for t in (1, 2, 3)]
+    outs = [native.pointnet_max(*args, threads=t) for t in (1, 2, 3)]
     if outs[0] is None:
         pytest.skip("this CPU/compiler has no AVX512-BF16: the PyTorch path is used")
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
     # one centre: the threads split its output columns instead (the global layer's case)
     for t in (2, 3):
-        one = native.pointnet_max_bf16(torch.tensor([5]), *args[1:], threads=t)
+        one = native.pointnet_max(torch.tensor([5]), *args[1:], threads=t)
         assert torch.equal(one[0], outs[0][5])
     # against a float32 evaluation of the same function (inputs of layers 2-3 rounded to bf16 as
     # the kernel does): 1% of the scale for the bf16 rounding of the hidden layer and output
@@ -459,10 +459,10 @@ def test_fused_pointnet_inference_fp32_is_independent_of_threads():
     w2, w3 = torch.randn(c2, c1, generator=g), torch.randn(c3, c2, generator=g)
     args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
             native.panels16(w2), torch.randn(c2, generator=g), native.panels16(w3), torch.randn(c3, generator=g))
-    outs = [native.pointnet_max_f32(*args, threads=t) for t in (1, 2, 3)]
+    outs = [native.pointnet_max(*args, threads=t) for t in (1, 2, 3)]
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
     for t in (2, 3):
-        one = native.pointnet_max_f32(torch.tensor([5]), *args[1:], threads=t)
+        one = native.pointnet_max(torch.tensor([5]), *args[1:], threads=t)
         assert torch.equal(one[0], outs[0][5])
     h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5])
     h2 = torch.relu(h1 @ w2.t() + args[7])

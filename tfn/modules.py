@@ -65,10 +65,10 @@ class _LinearMaxOverNeighbours(torch.autograd.Function):
         fused = None
         if x.dtype == torch.bfloat16 and w.shape[1] % 2 == 0:
             # one pass in registers (AVX512-BF16), the maximum of the float32 sums
-            fused = native.linear_max_bf16(x, native.vnni_pairs(w), torch.get_num_threads())
+            fused = native.linear_max(x, native.vnni_pairs(w), torch.get_num_threads())
         elif x.dtype == torch.float32 and cout % 16 == 0:
             # one pass in registers (float32 tiles with FMA)
-            fused = native.linear_max_f32(x, native.panels16(w), torch.get_num_threads())
+            fused = native.linear_max(x, native.panels16(w), torch.get_num_threads())
         if fused is not None:
             y, arg = fused
         else:
@@ -296,7 +296,7 @@ class MLP(nn.Module):
 
 
 def _fused_eval_weights(mlp: "MLP", dtype: torch.dtype):
-    """Eval weights of a 3-layer MLP for the fused kernels (tfn.native.pointnet_max_bf16 / _f32):
+    """Eval weights of a 3-layer MLP for the fused kernels (tfn.native.pointnet_max):
     (W1x, b1, R, W2, b2, W3, b3) with BatchNorm folded, float32 except W2, W3, packed for the
     kernel of `dtype` (bf16 VNNI pairs or float32 panels); R = the first layer's columns for the
     3 relative coordinates. Cached with the folded layers (MLP._layers)."""
@@ -315,16 +315,16 @@ def _fused_eval_weights(mlp: "MLP", dtype: torch.dtype):
 
 def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
     """max over neighbours j of mlp([x_j, pos_j - c_i]) for the centres `rows`, in eval, in one
-    native pass per neighbourhood (tfn.native.pointnet_max_bf16 or _f32, by the compute dtype):
+    native pass per neighbourhood (tfn.native.pointnet_max, bf16 or float32 by the compute dtype):
     x (B, N, C) or None, pos (B, N, 3), centres (M, 3) flat, nbr (M, K) flat indices into B * N
     points, rows (R,) -> (R, C_out) in the compute dtype; None where it does not apply (not three
     layers, sizes, no kernel)."""
     c1, c2, c3 = mlp.channels[1:] if len(mlp.channels) == 4 else (0, 0, 0)
     dtype = mlp.compute_dtype
     if dtype == torch.bfloat16:
-        kernel, fits = native.pointnet_max_bf16, not (c1 % 16 or c2 % 64 or c3 % 64)
+        fits = not (c1 % 16 or c2 % 64 or c3 % 64)
     elif dtype == torch.float32:
-        kernel, fits = native.pointnet_max_f32, not (c1 % 8 or c2 % 16 or c3 % 16)
+        fits = not (c1 % 8 or c2 % 16 or c3 % 16)
     else:
         return None
     if not fits or c1 == 0 or pos.device.type != "cpu" or not native.available("fused_inference"):
@@ -332,8 +332,9 @@ def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
     w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp, dtype)
     b, n = pos.shape[:2]
     p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
-    return kernel(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(), centres.float().contiguous(),
-                  p1.contiguous(), r1, w2, b2, w3, b3, torch.get_num_threads())
+    return native.pointnet_max(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(),
+                               centres.float().contiguous(), p1.contiguous(), r1, w2, b2, w3, b3,
+                               torch.get_num_threads())
 
 
 class PointNetConv(nn.Module):

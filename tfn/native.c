@@ -622,6 +622,22 @@ void tfn_grouped_affine_backward(const void *dz, const float *pos, const float *
    dot products), the precision of the bf16 matmuls it replaces; hidden activations are rounded
    to bf16 (nearest even), the output too. Centres are split over `threads` POSIX threads; every
    centre is computed alone, so the result does not depend on the thread count. */
+/* how a fused layer's centres are split over threads: by centre, or with fewer centres than
+   threads (a global layer: one per cloud) by output columns in blocks of `width`, each thread
+   recomputing layers 1-2; fills (lo, hi, q_lo, q_hi) per thread, returns the thread count */
+static int64_t pn_split(int64_t s, int64_t c3, int64_t width, int64_t threads, int64_t part[][4]) {
+    int64_t blocks = c3 / width, by_columns = s < threads && blocks > 1;
+    int64_t n = by_columns ? thread_count(threads, blocks, 1) : thread_count(threads, s, 1);
+    if (by_columns && n > blocks) n = blocks;
+    for (int64_t t = 0; t < n; t++) {
+        part[t][0] = by_columns ? 0 : s * t / n;
+        part[t][1] = by_columns ? s : s * (t + 1) / n;
+        part[t][2] = by_columns ? width * (blocks * t / n) : 0;
+        part[t][3] = by_columns ? width * (blocks * (t + 1) / n) : c3;
+    }
+    return n;
+}
+
 #if defined(__AVX512F__) && defined(__AVX512BF16__)
 #define PN_FUSED 1
 typedef struct {
@@ -715,16 +731,11 @@ int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr
                               int64_t c1, int64_t c2, int64_t c3, int64_t threads, uint16_t *out) {
 #ifdef PN_FUSED
     if (k < 1 || c1 % 16 || c2 % 64 || c3 % 64) return 0;
-    /* centres over the threads; with fewer centres than threads (a global layer: one per cloud)
-       the layer-3 columns instead, each thread recomputing layers 1-2 */
-    int64_t blocks = c3 / 64, by_columns = s < threads && blocks > 1;
-    int64_t n = by_columns ? thread_count(threads, blocks, 1) : thread_count(threads, s, 1);
-    if (by_columns && n > blocks) n = blocks;
+    int64_t part[MAX_THREADS][4], n = pn_split(s, c3, 64, threads, part);
     pn_job jobs[MAX_THREADS];
     for (int64_t t = 0; t < n; t++) {
-        pn_job j = {rows, nbr, 0, s, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out, 0, c3};
-        if (by_columns) { j.q_lo = 64 * (blocks * t / n); j.q_hi = 64 * (blocks * (t + 1) / n); }
-        else { j.lo = s * t / n; j.hi = s * (t + 1) / n; }
+        pn_job j = {rows, nbr, part[t][0], part[t][1], k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3,
+                    out, part[t][2], part[t][3]};
         jobs[t] = j;
     }
     run_jobs(pn_run, jobs, sizeof(pn_job), n);
@@ -908,14 +919,11 @@ int64_t tfn_pointnet_max_f32(const int64_t *rows, int64_t s, const int64_t *nbr,
                              const float *w2, const float *b2, const float *w3, const float *b3,
                              int64_t c1, int64_t c2, int64_t c3, int64_t threads, float *out) {
     if (k < 1 || c1 % 8 || c2 % 16 || c3 % 16) return 0;
-    int64_t blocks = c3 / 16, by_columns = s < threads && blocks > 1;
-    int64_t n = by_columns ? thread_count(threads, blocks, 1) : thread_count(threads, s, 1);
-    if (by_columns && n > blocks) n = blocks;
+    int64_t part[MAX_THREADS][4], n = pn_split(s, c3, 16, threads, part);
     pnf_job jobs[MAX_THREADS];
     for (int64_t t = 0; t < n; t++) {
-        pnf_job j = {rows, nbr, 0, s, k, pos, centres, p1, r1, w2, b2, w3, b3, c1, c2, c3, out, 0, c3};
-        if (by_columns) { j.q_lo = 16 * (blocks * t / n); j.q_hi = 16 * (blocks * (t + 1) / n); }
-        else { j.lo = s * t / n; j.hi = s * (t + 1) / n; }
+        pnf_job j = {rows, nbr, part[t][0], part[t][1], k, pos, centres, p1, r1, w2, b2, w3, b3, c1, c2, c3,
+                     out, part[t][2], part[t][3]};
         jobs[t] = j;
     }
     run_jobs(pnf_run, jobs, sizeof(pnf_job), n);

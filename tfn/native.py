@@ -5,11 +5,12 @@
   summed x, y, z in order, no FMA contraction; ties broken by the lower index) in about a
   millisecond instead of the ~100 ms of per-sample Python loops (the rollout latency).
 - Max over neighbours and the fused last Linear + max of training (`max_over_k`,
-  `linear_max_bf16`, `linear_max_backward`).
+  `linear_max`, `linear_max_backward`).
 - Training BatchNorm + ReLU (`bn_relu_forward/backward`) and the first Linear of a PointNet layer
   from its per-point part (`grouped_affine`): fewer passes over the (S * K, C) activations, which
   are memory bound.
-- The whole eval PointNet layer per neighbourhood (`pointnet_max_bf16`), activations in cache.
+- The whole eval PointNet layer per neighbourhood (`pointnet_max`, bf16 or float32), activations
+  in cache.
 
 The library is built for the CPU that runs it (`-march=native`, capped by ONEDNN_MAX_CPU_ISA /
 ATEN_CPU_CAPABILITY as tfn.hardware reads them: a cap below AVX-512 builds without it), cached
@@ -203,64 +204,32 @@ def panels16(w):
     return w.detach().float().t().reshape(cin, cout // 16, 16).permute(1, 0, 2).contiguous()
 
 
-def pointnet_max_f32(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
-    """The fused inference of a PointNet layer in float32 (see the C source): as pointnet_max_bf16,
-    but w2 (c2 / 16, c1, 16) and w3 (c3 / 16, c2, 16) float32 panels (panels16) -> out (s, c3)
-    float32, or None where these sizes have no kernel."""
-    import torch
-
-    tensors = (rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3)
-    if not all(t.is_contiguous() and t.device.type == "cpu" for t in tensors):
-        raise ValueError("pointnet_max_f32: contiguous CPU tensors expected")
-    c1, c2, c3 = p1.shape[1], w2.shape[0] * 16, w3.shape[0] * 16
-    k = nbr.shape[1]
-    if w2.shape != (c2 // 16, c1, 16) or w3.shape != (c3 // 16, c2, 16) or r1.shape != (3, c1):
-        raise ValueError(f"pointnet_max_f32: inconsistent shapes {[tuple(t.shape) for t in tensors]}")
-    out = torch.empty((rows.shape[0], c3), dtype=torch.float32)
-    done = library().tfn_pointnet_max_f32(
-        rows.data_ptr(), rows.shape[0], nbr.data_ptr(), k, pos.data_ptr(), centres.data_ptr(),
-        p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
-        c1, c2, c3, int(threads), out.data_ptr())
-    return out if done else None
-
-
-def linear_max_f32(x, w_panels, threads: int):
-    """max over K of x @ w.T with the argmax: x (M, K, Cin) contiguous float32 CPU, w_panels from
-    panels16(w) -> (y (M, Cout) float32, arg (M, Cout) uint8), or None where these sizes have no
-    kernel."""
-    import torch
-
-    m, k, cin = x.shape
-    cout = w_panels.shape[0] * 16
-    if x.dtype != torch.float32 or not x.is_contiguous() or w_panels.shape != (cout // 16, cin, 16):
-        raise ValueError(f"linear_max_f32: bad input {x.dtype} {tuple(x.shape)}, {tuple(w_panels.shape)}")
-    y = torch.empty((m, cout), dtype=torch.float32)
-    arg = torch.empty((m, cout), dtype=torch.uint8)
-    done = library().tfn_linear_max_f32(x.data_ptr(), m, k, cin, w_panels.data_ptr(), cout, int(threads),
-                                        y.data_ptr(), arg.data_ptr())
-    return (y, arg) if done else None
-
-
-def pointnet_max_bf16(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
+def pointnet_max(rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3, threads: int):
     """The fused inference of a PointNet layer (see the C source): torch CPU tensors, rows (s,)
     int64 centre rows, nbr (S, k) int64 into the points, pos (N, 3) and centres (S, 3) float32,
-    p1 (N, c1) and r1 (3, c1) float32, w2 (c1 / 2, c2, 2) and w3 (c2 / 2, c3, 2) bfloat16 (VNNI
-    pairs), b2 (c2,) and b3 (c3,) float32 -> out (s, c3) bfloat16, or None where this build or these
-    sizes have no fused kernel."""
+    p1 (N, c1) and r1 (3, c1) float32, b2 (c2,) and b3 (c3,) float32; w2, w3 either bfloat16 VNNI
+    pairs (c1 / 2, c2, 2), (c2 / 2, c3, 2) (vnni_pairs: the AVX512-BF16 kernel, out bfloat16) or
+    float32 panels (c2 / 16, c1, 16), (c3 / 16, c2, 16) (panels16: the float32 kernel, out float32)
+    -> out (s, c3), or None where this build or these sizes have no kernel."""
     import torch
 
     tensors = (rows, nbr, pos, centres, p1, r1, w2, b2, w3, b3)
     if not all(t.is_contiguous() and t.device.type == "cpu" for t in tensors):
-        raise ValueError("pointnet_max_bf16: contiguous CPU tensors expected")
-    c1, c2, c3 = p1.shape[1], w2.shape[1], w3.shape[1]
-    k = nbr.shape[1]
-    if w2.shape != (c1 // 2, c2, 2) or w3.shape != (c2 // 2, c3, 2) or r1.shape != (3, c1) or c1 % 2:
-        raise ValueError(f"pointnet_max_bf16: inconsistent shapes {[tuple(t.shape) for t in tensors]}")
-    out = torch.empty((rows.shape[0], c3), dtype=torch.bfloat16)
-    done = library().tfn_pointnet_max_bf16(
-        rows.data_ptr(), rows.shape[0], nbr.data_ptr(), k, pos.data_ptr(), centres.data_ptr(),
-        p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
-        c1, c2, c3, int(threads), out.data_ptr())
+        raise ValueError("pointnet_max: contiguous CPU tensors expected")
+    c1, bf16 = p1.shape[1], w2.dtype == torch.bfloat16
+    if bf16:
+        c2, c3 = w2.shape[1], w3.shape[1]
+        layout = ((c1 // 2, c2, 2), (c2 // 2, c3, 2)) if c1 % 2 == 0 else None
+    else:
+        c2, c3 = w2.shape[0] * 16, w3.shape[0] * 16
+        layout = ((c2 // 16, c1, 16), (c3 // 16, c2, 16))
+    if layout is None or (w2.shape, w3.shape) != layout or r1.shape != (3, c1) or w3.dtype != w2.dtype:
+        raise ValueError(f"pointnet_max: inconsistent shapes {[tuple(t.shape) for t in tensors]}")
+    out = torch.empty((rows.shape[0], c3), dtype=torch.bfloat16 if bf16 else torch.float32)
+    kernel = library().tfn_pointnet_max_bf16 if bf16 else library().tfn_pointnet_max_f32
+    done = kernel(rows.data_ptr(), rows.shape[0], nbr.data_ptr(), nbr.shape[1], pos.data_ptr(), centres.data_ptr(),
+                  p1.data_ptr(), r1.data_ptr(), w2.data_ptr(), b2.data_ptr(), w3.data_ptr(), b3.data_ptr(),
+                  c1, c2, c3, int(threads), out.data_ptr())
     return out if done else None
 
 
@@ -271,20 +240,24 @@ def vnni_pairs(w):
         .permute(0, 2, 1).contiguous()
 
 
-def linear_max_bf16(x, w_pairs, threads: int):
-    """max over K of x @ w.T with the argmax: x (M, K, Cin) contiguous bf16 CPU, w_pairs from
-    vnni_pairs(w) -> (y (M, Cout) bf16, arg (M, Cout) uint8), or None where this build or these
-    sizes have no kernel."""
+def linear_max(x, w_packed, threads: int):
+    """max over K of x @ w.T with the argmax, in registers: x (M, K, Cin) contiguous CPU, bfloat16
+    with w_packed = vnni_pairs(w) (the AVX512-BF16 kernel) or float32 with w_packed = panels16(w)
+    -> (y (M, Cout) in x's dtype, arg (M, Cout) uint8), or None where this build or these sizes
+    have no kernel."""
     import torch
 
     m, k, cin = x.shape
-    cout = w_pairs.shape[1]
-    if x.dtype != torch.bfloat16 or not x.is_contiguous() or w_pairs.shape != (cin // 2, cout, 2):
-        raise ValueError(f"linear_max_bf16: bad input {x.dtype} {tuple(x.shape)}, {tuple(w_pairs.shape)}")
-    y = torch.empty((m, cout), dtype=torch.bfloat16)
+    bf16 = x.dtype == torch.bfloat16
+    cout = w_packed.shape[1] if bf16 else w_packed.shape[0] * 16
+    layout = (cin // 2, cout, 2) if bf16 else (cout // 16, cin, 16)
+    if (x.dtype not in (torch.bfloat16, torch.float32) or w_packed.dtype != x.dtype or not x.is_contiguous()
+            or w_packed.shape != layout):
+        raise ValueError(f"linear_max: bad input {x.dtype} {tuple(x.shape)}, {w_packed.dtype} {tuple(w_packed.shape)}")
+    y = torch.empty((m, cout), dtype=x.dtype)
     arg = torch.empty((m, cout), dtype=torch.uint8)
-    done = library().tfn_linear_max_bf16(x.data_ptr(), m, k, cin, w_pairs.data_ptr(), cout, int(threads),
-                                         y.data_ptr(), arg.data_ptr())
+    kernel = library().tfn_linear_max_bf16 if bf16 else library().tfn_linear_max_f32
+    done = kernel(x.data_ptr(), m, k, cin, w_packed.data_ptr(), cout, int(threads), y.data_ptr(), arg.data_ptr())
     return (y, arg) if done else None
 
 
