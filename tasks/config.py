@@ -64,8 +64,15 @@ def _kind(value) -> str:
 
 
 def _same_kind(default, value) -> bool:
-    """Whether an override may replace `default` (a default of None accepts anything)."""
-    return default is None or _kind(default) == _kind(value)
+    """Whether an override may replace `default` (a default of None accepts anything; a list of
+    numbers takes numbers)."""
+    if default is None:
+        return True
+    if _kind(default) != _kind(value):
+        return False
+    if _kind(default) == "a list" and default and all(_kind(d) == "a number" for d in default):
+        return all(_kind(v) == "a number" for v in value)
+    return True
 
 
 def expand_dotted(changes: Mapping) -> dict:

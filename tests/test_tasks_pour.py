@@ -41,6 +41,11 @@ def test_unknown_task_and_key_list_the_valid_ones():
         tasks.task_config("PourWater-3D", horizn=5)
     with pytest.raises(KeyError, match="gap"):
         tasks.task_config("PourWater-3D", **{"scene.gapp": [0.1, 0.2]})
+    for bad in ("oops", ["a", "b"], {"lo": 0.1}):
+        with pytest.raises(ValueError, match="scene.gap must be a list"):
+            tasks.task_config("PourWater-3D", **{"scene.gap": bad})
+    with pytest.raises(ValueError, match="horizon must be a number"):
+        tasks.task_config("PourWater-3D", horizon="long")
     cfg = tasks.task_config("PourWater-6D", **{"scene.gap": [0.1, 0.1]})
     assert cfg["action_dims"] == [0, 1, 2, 3, 4, 5] and cfg["scene"]["gap"] == [0.1, 0.1]
     assert cfg["scene"]["start_pose"]["tilt_y"][1] == pytest.approx(np.pi / 4)
@@ -314,3 +319,11 @@ def test_particles_stay_in_the_world_box_at_the_action_bounds(task):
         pos = world.particle_positions()
         assert pos[:, 1].min() >= 0.0, (step, float(pos[:, 1].min()))
         assert np.all(pos >= lo) and np.all(pos <= hi), step
+
+
+def test_generation_with_a_bad_override_writes_nothing(tmp_path):
+    """A bad value fails when the task config is merged, before a manifest is written."""
+    out = tmp_path / "data"
+    with pytest.raises(ValueError, match="scene.gap must be a list"):
+        tasks.generate_dataset("PourWater-3D", 1, str(out), 0, **{"scene.gap": "oops"})
+    assert not (out / "manifest.json").exists()
