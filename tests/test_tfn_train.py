@@ -105,6 +105,13 @@ def test_checkpoint_errors(tmp_path):
     torch.save(payload, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="other.pt: weights do not fit method .directvector.*another method or architecture"):
         checkpoint.load_policy(str(tmp_path / "other.pt"))
+    legacy = json.loads(json.dumps(payload["config"]))
+    legacy["policy"].pop("precision")
+    legacy["policy"]["method"] = "toolflownet"
+    legacy["policy"]["bf16"] = False                  # a checkpoint from before policy.precision
+    torch.save(dict(payload, config=legacy), tmp_path / "legacy.pt")
+    policy, loaded = checkpoint.load_policy(str(tmp_path / "legacy.pt"))
+    assert loaded["config"]["policy"]["precision"] == "fp32" and policy.precision.name == "fp32"
     torch.save({"format": "something"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a tfn-checkpoint"):
         checkpoint.load_raw(str(tmp_path / "bad.pt"))

@@ -66,6 +66,9 @@ def load_raw(path: str) -> dict:
         raise ValueError(f"{path}: not a {FORMAT} file")
     if payload.get("version") != VERSION:
         raise ValueError(f"{path}: checkpoint version {payload.get('version')} (this code reads {VERSION})")
+    policy = payload.get("config", {}).get("policy") if isinstance(payload.get("config"), dict) else None
+    if isinstance(policy, dict) and "bf16" in policy:   # written before `precision` replaced it
+        policy["precision"] = "bf16" if policy.pop("bf16") else "fp32"
     payload["path"] = path
     return payload
 
