@@ -71,4 +71,9 @@ def compiled_kernel_count() -> int:
     """How many kernel instances Taichi has materialised in this process (to check for recompiles)."""
     from taichi.lang import impl
 
-    return sum(len(k.compiled_kernels) for k in impl.get_runtime().kernels)
+    # a diagnostic (tests check that a new scene compiles nothing): it reads Taichi's runtime
+    # objects, so another Taichi release may lack them
+    try:
+        return sum(len(k.compiled_kernels) for k in impl.get_runtime().kernels)
+    except AttributeError as e:
+        raise RuntimeError(f"compiled_kernel_count needs Taichi 1.7's runtime objects ({e})") from None
