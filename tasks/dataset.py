@@ -142,11 +142,12 @@ def config_hash(task_config: Mapping) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _differing_keys(a, b, prefix: str = "") -> list[str]:
+def differing_keys(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested mappings (for error messages)."""
     if not (isinstance(a, dict) and isinstance(b, dict)):
         return [prefix.rstrip(".") or "(root)"] if a != b else []
-    return [k for key in sorted(set(a) | set(b), key=str) for k in _differing_keys(a.get(key), b.get(key),
-                                                                                    f"{prefix}{key}.")]
+    return [k for key in sorted(set(a) | set(b), key=str) for k in differing_keys(a.get(key), b.get(key),
+                                                                                   f"{prefix}{key}.")]
 
 
 class DatasetWriter:
@@ -180,7 +181,7 @@ class DatasetWriter:
                 now = json.loads(json.dumps(dict(task_config), default=list))
                 if made != now:
                     raise ValueError(f"{manifest_path}: existing dataset was made with another task config "
-                                     f"(differs in {_differing_keys(made, now)}); continue it with the same "
+                                     f"(differs in {differing_keys(made, now)}); continue it with the same "
                                      "settings, or write to a new folder")
         else:
             self.manifest = {

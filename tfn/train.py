@@ -86,14 +86,10 @@ def write_json(path: str, obj, **dump_options) -> None:
     write_atomic(path, json.dumps(obj, **dump_options).encode())
 
 
-def differing_keys(a, b, prefix: str = "") -> list[str]:
-    """Dotted keys whose values differ between two nested mappings."""
-    if not (isinstance(a, dict) and isinstance(b, dict)):
-        return [prefix.rstrip(".") or "(root)"] if a != b else []
-    out = []
-    for key in sorted(set(a) | set(b), key=str):
-        out += differing_keys(a.get(key), b.get(key), f"{prefix}{key}.")
-    return out
+def differing_keys(a, b) -> list[str]:
+    from tasks.dataset import differing_keys as dotted
+
+    return dotted(a, b)
 
 
 def read_json(path: str):
