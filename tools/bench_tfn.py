@@ -10,8 +10,10 @@ maximum RSS.
 The floor: the network's FLOPs (counted by torch.utils.flop_counter on the PyTorch reference
 path: every Linear as a dense GEMM, forward and backward, the model FLOPs of an MFU figure)
 divided by the GEMM rate this machine reaches at the chosen precision, measured in the same run
-(the best of a few large matmuls on torch's threads). `*_floor_ratio_*` = measured time / floor:
-1.0 would mean every cycle spent in GEMMs at the machine's best rate.
+(the best of a few large matmuls on torch's threads). `*_floor_s_*` uses the best rate of the run;
+`*_floor_ratio_*` = measured time / floor, with the rate probed right before the timed steps (or
+inference calls) it is paired with, the median of those probes: 1.0 would mean every cycle spent
+in GEMMs at the machine's best rate. The spread of the probes is in `gemm_gflops_probe_min`.
 """
 from __future__ import annotations
 
@@ -86,42 +88,50 @@ def time_train_step(n_points: int, k: int, batch: int, steps: int, precision: st
     return _train_step_times(n_points, k, batch, steps, precision, compile_, cached_plan)[0]
 
 
-def _train_step_times(n_points, k, batch, steps, precision="auto", compile_=False, cached_plan=True):
+def _train_step_times(n_points, k, batch, steps, precision="auto", compile_=False, cached_plan=True,
+                      probe=None):
     """-> (median, best) seconds of `steps` training steps after two warm-up steps (the first two
-    steps fault in the process's working set: activations, gradients, Adam's state)."""
+    steps fault in the process's working set: activations, gradients, Adam's state), and the
+    results of `probe()` called right before each timed step (the GEMM rate under the same load)."""
     policy, cfg = _policy(n_points, k, precision, compile_)
     data = _samples(n_points, batch, cfg)
     if not cached_plan:
         data.pop("plan")
     opt = torch.optim.Adam(policy.parameters(), lr=1e-4)
     policy.train()
-    times = []
+    times, probes = [], []
     for i in range(steps + 2):                     # the first two steps are the warm-up
+        if probe is not None and i >= 2:
+            probes.append(probe())
         t0 = time.perf_counter()
         loss, _ = policy.compute_loss(data)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times[2:])), float(np.min(times[2:]))
+    return float(np.median(times[2:])), float(np.min(times[2:])), probes
 
 
-def time_inference(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float, float]:
-    """-> (median ms per act() call, of which ms for the plan, best ms per act() call)."""
+def time_inference(n_points: int, k: int, reps: int, precision: str = "auto",
+                   probe=None) -> tuple[float, float, float, list]:
+    """-> (median ms per act() call, of which ms for the plan, best ms per act() call, the results
+    of `probe()` called before every fifth call)."""
     policy, cfg = _policy(n_points, k, precision, False)
     policy.eval()  # as a loaded checkpoint is (tfn.checkpoint): act() then switches no modes
     obs = _observation(n_points)
     policy.act(obs)
-    t_act, t_plan = [], []
+    t_act, t_plan, probes = [], [], []
     pos = torch.from_numpy(obs["points"])[None]
-    for _ in range(reps):
+    for i in range(reps):
+        if probe is not None and i % 5 == 0:
+            probes.append(probe())
         t0 = time.perf_counter()
         policy.act(obs)
         t_act.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         build_plan(pos, torch.tensor([n_points]), cfg.hierarchy)
         t_plan.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act))
+    return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act)), probes
 
 
 def model_flops(n_points: int, k: int, batch: int) -> tuple[float, float]:
@@ -160,6 +170,10 @@ def gemm_rate(dtype: torch.dtype, reps: int = 3) -> tuple[float, tuple]:
     return best, best_shape
 
 
+def _median_rate(probes: list) -> float:
+    return float(np.median([p[0] for p in probes]))
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -174,28 +188,35 @@ def run(args) -> dict:
            **precision.as_dict(), "torch_threads": torch.get_num_threads(), "malloc_tuned": tune_malloc(),
            "load_avg_1m_before": os.getloadavg()[0]}     # other jobs on the machine inflate timings
     name = precision.name
-    # median of the timed steps (the figure to quote) and the best one (this machine is shared)
-    res["train_step_s_2000"], res["train_step_s_2000_best"] = _train_step_times(2000, 64, args.batch, steps, name,
-                                                                                args.compile)
-    res["train_step_s_512"], res["train_step_s_512_best"] = _train_step_times(512, 16, args.batch, steps, name,
-                                                                              args.compile)
+    # the GEMM rate is probed right before each timed step and each group of inference calls, so
+    # a floor ratio pairs a time with the rate under the same load (this machine's speed drifts)
+    probe = lambda: gemm_rate(precision.dtype, reps=1)        # noqa: E731
+    timed = {}
+    for n_points, k, key in ((2000, 64, "2000"), (512, 16, "512")):
+        # median of the timed steps (the figure to quote) and the best one (this machine is shared)
+        median, best, rates = _train_step_times(n_points, k, args.batch, steps, name, args.compile, probe=probe)
+        res[f"train_step_s_{key}"], res[f"train_step_s_{key}_best"] = median, best
+        timed[key] = rates
     if args.baseline:
         with native.disabled("pointops"):
             res["train_step_s_2000_plain_fp32"] = time_train_step(2000, 64, args.batch, 1, "fp32", False, False)
     if args.fp32 and name != "fp32":
         res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, "fp32")
-    res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"] = time_inference(2000, 64, reps, name)
-    rate, shape = gemm_rate(precision.dtype)
+    (res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"],
+     infer_rates) = time_inference(2000, 64, reps, name, probe=probe)
+    probes = [gemm_rate(precision.dtype)] + infer_rates + [r for rates in timed.values() for r in rates]
+    rate, shape = max(probes, key=lambda p: p[0])
     res["gemm_gflops"], res["gemm_shape"] = rate / 1e9, list(shape)
+    res["gemm_gflops_probe_min"] = min(p[0] for p in probes) / 1e9
     for n_points, k, key in ((2000, 64, "2000"), (512, 16, "512")):
         train_flops, infer_flops = model_flops(n_points, k, args.batch)
         res[f"train_step_gflop_{key}"] = train_flops / 1e9
         res[f"train_step_floor_s_{key}"] = train_flops / rate
-        res[f"train_step_floor_ratio_{key}"] = res[f"train_step_s_{key}"] / res[f"train_step_floor_s_{key}"]
+        res[f"train_step_floor_ratio_{key}"] = res[f"train_step_s_{key}"] * _median_rate(timed[key]) / train_flops
         if key == "2000":
             res["infer_gflop_2000"] = infer_flops / 1e9
             res["infer_floor_ms_2000"] = 1e3 * infer_flops / rate
-            res["infer_floor_ratio_2000"] = res["infer_ms_2000"] / res["infer_floor_ms_2000"]
+            res["infer_floor_ratio_2000"] = res["infer_ms_2000"] / 1e3 * _median_rate(infer_rates) / infer_flops
     res["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     res["load_avg_1m_after"] = os.getloadavg()[0]
     for k, v in res.items():
