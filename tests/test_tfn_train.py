@@ -45,7 +45,14 @@ def test_train_then_evaluate_writes_summary(tmp_path, capsys):
     assert [x["kind"] for x in lines] == ["train", "eval", "train", "eval"]
     assert tfn_evaluate.main(["--checkpoint", str(run), "--episodes", "2", "--seed", "500", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["episodes"] == 2 and 0.0 <= out["success_rate"] <= 1.0 and out["seeds"] == [500, 501]
+    assert out["episodes"] == 2 and out["seeds"] == [500, 501]
+    assert out["success_rate"] == pytest.approx(np.mean([r["success"] for r in out["results"]]))
+    # best.pt on the run's own evaluation seeds reproduces the training's evaluation of that
+    # snapshot (the first evaluation that reached the best success), returns included
+    again = tfn_evaluate.evaluate(str(run / "best.pt"), progress=False)
+    best = next(e for e in summary["evaluations"] if e["success"] == summary["best_success"])
+    assert again["success_rate"] == best["success"]
+    assert np.mean([r["return"] for r in again["results"]]) == pytest.approx(best["mean_return"], rel=1e-6)
     assert tfn_evaluate.main(["--checkpoint", str(run / "best.pt"), "--episodes", "1", "--video"]) == 0
     assert (run / "videos" / "episode_100000.mp4").is_file()
 
@@ -77,19 +84,24 @@ def test_resume_reaches_the_same_result(tmp_path, monkeypatch):
     assert epochs == [1, 1, 2, 2, 3, 3]
 
 
-def test_config_errors(tmp_path):
-    path = _config(tmp_path)
-    with pytest.raises(ValueError, match="unknown config key 'train.epoch'.*epochs"):
-        load_config(path, ["train.epoch=3"])
-    with pytest.raises(ValueError, match="unknown config key 'polcy'"):
-        load_config(path, ["polcy.dropout=0"])
-    with pytest.raises(ValueError, match="must be int"):
-        load_config(path, ["train.epochs=many"])
-    with pytest.raises(ValueError, match="key=value"):
-        load_config(path, ["train.epochs"])
-    assert load_config(path, ["train.lr=1"]).train.lr == 1.0
+@pytest.mark.parametrize("override, message", [
+    ("train.epoch=3", "unknown config key 'train.epoch'.*epochs"),
+    ("polcy.dropout=0", "unknown config key 'polcy'"),
+    ("train.epochs=many", "must be int"),
+    ("train.epochs", "key=value"),
+])
+def test_config_override_errors(tmp_path, override, message):
+    with pytest.raises(ValueError, match=message):
+        load_config(_config(tmp_path), [override])
+
+
+def test_config_override_sets_the_value(tmp_path):
+    assert load_config(_config(tmp_path), ["train.lr=1"]).train.lr == 1.0
+
+
+def test_train_cli_refuses_an_unknown_override(tmp_path):
     with pytest.raises(SystemExit):
-        tfn_train.main(["--config", path, "bogus=1"])
+        tfn_train.main(["--config", _config(tmp_path), "bogus=1"])
 
 
 def test_checkpoint_errors(tmp_path):
@@ -168,17 +180,23 @@ def test_checkpoint_loader_survives_random_and_truncated_bytes(tmp_path):
         assert "weights_only=False" not in str(info.value)
 
 
-def test_config_values_are_checked_when_loaded():
-    """Values out of range fail at load with the key and the value, before any work; a number
-    that YAML 1.1 reads as text ("1e-4") is still a number."""
-    for item, pattern in (("eval.every_epochs=0", "'eval.every_epochs' must be at least 1, got 0"),
-                          ("policy.max_points=-5", "'policy.max_points' must be at least 16, got -5"),
-                          ("data.num_demos=-1", "'data.num_demos' must be at least 1, got -1"),
-                          ("train.lr=-1", "'train.lr' must be in"), ("policy.dropout=1.0", "'policy.dropout'"),
-                          ("policy.neighbors1=300", "'policy.neighbors1' must be in \\[1, 255\\]"),
-                          ("train.lr=nan", "'train.lr'")):
-        with pytest.raises(ValueError, match=pattern):
-            load_config(None, [item])
+@pytest.mark.parametrize("override, message", [
+    ("eval.every_epochs=0", "'eval.every_epochs' must be at least 1, got 0"),
+    ("policy.max_points=-5", "'policy.max_points' must be at least 16, got -5"),
+    ("data.num_demos=-1", "'data.num_demos' must be at least 1, got -1"),
+    ("train.lr=-1", "'train.lr' must be in"),
+    ("policy.dropout=1.0", "'policy.dropout'"),
+    ("policy.neighbors1=300", "'policy.neighbors1' must be in \\[1, 255\\]"),
+    ("train.lr=nan", "'train.lr'"),
+])
+def test_config_values_are_checked_when_loaded(override, message):
+    """Values out of range fail at load with the key and the value, before any work."""
+    with pytest.raises(ValueError, match=message):
+        load_config(None, [override])
+
+
+def test_config_number_in_yaml_1_1_text_form_is_a_number():
+    """A number that YAML 1.1 reads as text ("1e-4") is still a number; other text is not."""
     from tfn.config import config_from_dict
     assert config_from_dict({"train": {"lr": "1e-4"}}).train.lr == 1e-4
     with pytest.raises(ValueError, match="'train.lr' must be float"):

@@ -235,7 +235,8 @@ class Workspace:
         results = run_episodes(env, lambda obs, info: self.policy.act(obs), self.eval_seeds,
                                self.cfg.eval.max_steps, progress=self.cfg.train.progress)
         env.close()
-        return {"success": success_rate(results), "episodes": len(results)}
+        return {"success": success_rate(results), "episodes": len(results),
+                "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0}
 
     # --- training ------------------------------------------------------------------------------
     def train_epoch(self) -> dict:
