@@ -11,7 +11,9 @@ import importlib
 
 import gymnasium
 
-from .config import load_yaml_config, merge
+from fluidsim.configtools import merge
+
+from .config import load_yaml_config
 
 # task name -> its YAML file in configs/tasks/
 TASKS: dict[str, str] = {
@@ -30,7 +32,7 @@ def task_config(name: str, **overrides) -> dict:
     if name not in TASKS:
         raise KeyError(f"unknown task {name!r}; valid tasks: {task_names()} "
                        f"(Gymnasium ids: {[gym_id(n) for n in task_names()]})")
-    return merge(load_yaml_config(TASKS[name]), overrides, strict=True, where=f"{name} config")
+    return merge(load_yaml_config(TASKS[name]), overrides, strict=True, where=name)
 
 
 def make(name: str, render_mode: str | None = None, **overrides):

@@ -37,14 +37,14 @@ def snapshot(env):
 def test_unknown_task_and_key_list_the_valid_ones():
     with pytest.raises(KeyError, match="PourWater-3D"):
         tasks.make("PourWater-2D")
-    with pytest.raises(KeyError, match="horizon"):
+    with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.horizn'; valid keys here: .*horizon"):
         tasks.task_config("PourWater-3D", horizn=5)
-    with pytest.raises(KeyError, match="gap"):
+    with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.scene.gapp'.*gap"):
         tasks.task_config("PourWater-3D", **{"scene.gapp": [0.1, 0.2]})
     for bad in ("oops", ["a", "b"], {"lo": 0.1}):
-        with pytest.raises(ValueError, match="scene.gap must be a list"):
+        with pytest.raises(ValueError, match="'PourWater-3D.scene.gap' must be a list"):
             tasks.task_config("PourWater-3D", **{"scene.gap": bad})
-    with pytest.raises(ValueError, match="horizon must be a number"):
+    with pytest.raises(ValueError, match="'PourWater-3D.horizon' must be a number"):
         tasks.task_config("PourWater-3D", horizon="long")
     cfg = tasks.task_config("PourWater-6D", **{"scene.gap": [0.1, 0.1]})
     assert cfg["action_dims"] == [0, 1, 2, 3, 4, 5] and cfg["scene"]["gap"] == [0.1, 0.1]
@@ -271,7 +271,7 @@ def test_camera_water_images_and_render_options():
     assert np.count_nonzero(obs["classes"] == 2) <= np.count_nonzero(obs["seg"] == 2)
     frame = env.render()
     assert frame.dtype == np.uint8 and frame.shape == (256, 256, 3)
-    with pytest.raises(KeyError, match="water"):
+    with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.observation.watr'.*water"):
         tasks.make("PourWater-3D", **{"observation.watr": "camera"})
 
 
@@ -279,7 +279,7 @@ def test_demo_cli_writes_an_overlaid_video(tmp_path):
     """`--demo --overlay` writes a video whose frames carry the ground-truth flow colour (magenta
     arrows on the tool) that the plain video lacks."""
     import imageio.v2 as imageio
-    from fluidsim.overlay import FLOW_COLORS
+    from tasks.overlay import FLOW_COLORS
     from tasks.pour_cli import main
 
     def magenta_pixels(path):
@@ -324,6 +324,6 @@ def test_particles_stay_in_the_world_box_at_the_action_bounds(task):
 def test_generation_with_a_bad_override_writes_nothing(tmp_path):
     """A bad value fails when the task config is merged, before a manifest is written."""
     out = tmp_path / "data"
-    with pytest.raises(ValueError, match="scene.gap must be a list"):
+    with pytest.raises(ValueError, match="'PourWater-3D.scene.gap' must be a list"):
         tasks.generate_dataset("PourWater-3D", 1, str(out), 0, **{"scene.gap": "oops"})
     assert not (out / "manifest.json").exists()

@@ -1,17 +1,19 @@
 """Experiment configuration: YAML file + `key=value` overrides -> a typed, validated `Config`.
 
 Sections mirror the workspace: `policy` (method and network, tfn.policies.PolicyConfig), `data`
-(the demonstrations), `train` (optimisation), `eval` (closed-loop rollouts). Unknown keys are
-errors that list the valid ones. Every run saves its resolved config, which reproduces it.
+(the demonstrations), `train` (optimisation), `eval` (closed-loop rollouts). Built by the
+project's one configuration mechanism (fluidsim.configtools): unknown keys are errors that list
+the valid ones, values are checked against the field types and the RANGES below, overrides are
+`key=value`. Every run saves its resolved config, which reproduces it.
 """
 from __future__ import annotations
 
 import dataclasses
-import math
-import typing
 from dataclasses import dataclass, field
 
 import yaml
+
+from fluidsim.configtools import build, check_range, merge, parse_overrides
 
 from .hardware import PRECISIONS
 from .policies import PolicyConfig
@@ -62,39 +64,6 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-def _coerce(value, typ, where: str):
-    origin = typing.get_origin(typ) or typ
-    if typ is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if typ is float and isinstance(value, str):
-        # YAML 1.1 reads "1e-4" (no dot) as a string: a number written as text is still a number
-        try:
-            return float(value)
-        except ValueError:
-            pass
-    if origin in (dict, list) and isinstance(value, origin):
-        return value
-    if typ in (int, float, str, bool) and type(value) is typ:
-        return value
-    raise ValueError(f"config key '{where}' must be {getattr(typ, '__name__', typ)}, got {value!r}")
-
-
-def _fill(obj, values: dict, prefix: str = "") -> None:
-    hints = typing.get_type_hints(type(obj))
-    names = [f.name for f in dataclasses.fields(obj)]
-    for key, value in values.items():
-        where = prefix + key
-        if key not in names:
-            raise ValueError(f"unknown config key '{where}'; valid keys here: {', '.join(names)}")
-        current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            if not isinstance(value, dict):
-                raise ValueError(f"config key '{where}' is a section, got {value!r}")
-            _fill(current, value, where + ".")
-        else:
-            setattr(obj, key, _coerce(value, hints[key], where))
-
-
 # (low, high) per numeric key, inclusive; None: unbounded. Checked when a config is loaded.
 RANGES = {
     "policy.max_points": (16, None), "policy.neighbors1": (1, 255), "policy.neighbors2": (1, 255),
@@ -112,34 +81,15 @@ RANGES = {
 def _check_ranges(cfg: "Config") -> None:
     for key, (low, high) in RANGES.items():
         section, name = key.split(".")
-        value = getattr(getattr(cfg, section), name)
-        if not math.isfinite(value) or (low is not None and value < low) or (high is not None and value > high):
-            bounds = f"at least {low}" if high is None else f"in [{low}, {high}]"
-            raise ValueError(f"config key '{key}' must be {bounds}, got {value!r}")
-
-
-def parse_overrides(items: list[str]) -> dict:
-    """["train.epochs=3", "run_dir=/tmp/x"] -> nested dict (values parsed as YAML scalars)."""
-    out: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} must look like key=value (e.g. train.epochs=3)")
-        key, raw = item.split("=", 1)
-        node = out
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = yaml.safe_load(raw) if raw != "" else ""
-    return out
+        check_range(key, getattr(getattr(cfg, section), name), low, high)
 
 
 def config_from_dict(values: dict) -> Config:
-    cfg = Config()
     policy = (values or {}).get("policy")
     if isinstance(policy, dict) and "bf16" in policy:
         raise ValueError("config key 'policy.bf16' was replaced by 'policy.precision': auto (bf16 where the "
                          "hardware has it, else fp32), fp32 or bf16")
-    _fill(cfg, values or {})
+    cfg = build(Config, values or {})
     _check_ranges(cfg)
     cfg.data.generator = check_registry_name(cfg.data.generator, "data.generator")
     cfg.eval.env_factory = check_registry_name(cfg.eval.env_factory, "eval.env_factory")
@@ -151,13 +101,6 @@ def config_from_dict(values: dict) -> Config:
     return cfg
 
 
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def load_config(path: str | None, overrides: list[str] = ()) -> Config:
     values: dict = {}
     if path is not None:
@@ -166,7 +109,7 @@ def load_config(path: str | None, overrides: list[str] = ()) -> Config:
         if not isinstance(values, dict):
             raise ValueError(f"{path}: a config must be a YAML mapping")
     try:
-        return config_from_dict(_merge(values, parse_overrides(list(overrides))))
+        return config_from_dict(merge(values, parse_overrides(overrides), strict=False))
     except ValueError as e:
         raise ValueError(f"{path or 'config'}: {e}") from None
 
