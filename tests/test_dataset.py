@@ -91,30 +91,53 @@ w.add_episode(0, [step]); os._exit(1)
     assert "numpy" in DemoDataset(tmp_path).manifest["versions"]
 
 
-def test_refuses_other_format_version_task_and_corruption(tmp_path):
-    rng = np.random.default_rng(3)
-    DatasetWriter(tmp_path, "T", CLASSES, [0]).add_episode(0, _steps(rng))
-    manifest = tmp_path / "manifest.json"
-    good = json.loads(manifest.read_text())
-    with pytest.raises(ValueError, match="task 'T'"):
-        DemoDataset(tmp_path, task="PourWater-3D")
-    with pytest.raises(ValueError, match="differ"):
-        DemoDataset(tmp_path, class_names=["tool", "water"])
-    for change, pattern in (({"format": "softgym"}, "format is 'softgym'"), ({"format_version": 2}, "format_version 2")):
-        manifest.write_text(json.dumps({**good, **change}))
-        with pytest.raises(ValueError, match=pattern) as e:
-            DemoDataset(tmp_path)
-        assert "manifest.json" in str(e.value)
-    manifest.write_text("{not json")
+def _written(tmp_path):
+    DatasetWriter(tmp_path, "T", CLASSES, [0]).add_episode(0, _steps(np.random.default_rng(3)))
+    return tmp_path / "manifest.json"
+
+
+@pytest.mark.parametrize("expect, message", [
+    ({"task": "PourWater-3D"}, "task 'T'"),
+    ({"class_names": ["tool", "water"]}, "differ"),
+])
+def test_refuses_another_task_or_classes(tmp_path, expect, message):
+    _written(tmp_path)
+    with pytest.raises(ValueError, match=message):
+        DemoDataset(tmp_path, **expect)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"format": "softgym"}, "manifest.json.*format is 'softgym'|format is 'softgym'.*manifest.json"),
+    ({"format_version": 2}, "manifest.json.*format_version 2|format_version 2.*manifest.json"),
+])
+def test_refuses_another_format(tmp_path, change, message):
+    manifest = _written(tmp_path)
+    manifest.write_text(json.dumps({**json.loads(manifest.read_text()), **change}))
+    with pytest.raises(ValueError, match=message):
+        DemoDataset(tmp_path)
+
+
+def test_refuses_a_manifest_that_is_not_json(tmp_path):
+    _written(tmp_path).write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         DemoDataset(tmp_path)
-    manifest.write_text(json.dumps(good))
+
+
+def test_refuses_a_corrupt_episode_file_by_name(tmp_path):
+    _written(tmp_path)
     (tmp_path / "episode_00000.npz").write_bytes(b"garbage")
     with pytest.raises(ValueError, match="episode_00000.npz"):
         DemoDataset(tmp_path).episode(0)
+
+
+def test_refuses_a_missing_episode_file(tmp_path):
+    _written(tmp_path)
     os.remove(tmp_path / "episode_00000.npz")
     with pytest.raises(ValueError, match="missing"):
         DemoDataset(tmp_path)
+
+
+def test_a_missing_folder_is_file_not_found(tmp_path):
     with pytest.raises(FileNotFoundError):
         DemoDataset(tmp_path / "nowhere")
 

@@ -141,32 +141,58 @@ def test_each_point_has_the_class_of_the_surface_it_lies_on(scene, renderer):
         assert cloud.visible_counts[c] == np.sum(frame.ids == obj)
 
 
-def test_camera_that_sees_nothing_errors_or_flags(scene, renderer, world):
-    """No tool in view (camera at the sky, tool behind it): EmptyToolError, or an explicit flag."""
+SKY = Camera((0.0, 0.5, 0.0), (0.3, 1.5, 0.2))           # looks up, away from every object
+TOOL_AND_WATER = CloudSpec(objects=(tool_id(0), ID_FLUID))
+
+
+def _sky_frame(scene, renderer):
     scene.add_tool(Sphere(0.05), make_pose(position=(0, 0.2, 0)))
-    sky = Camera((0.0, 0.5, 0.0), (0.3, 1.5, 0.2))
-    frame = renderer.render(sky, rgb=False)
+    return renderer.render(SKY, rgb=False)
+
+
+def test_a_camera_that_sees_nothing_says_so(scene, renderer):
+    frame = _sky_frame(scene, renderer)
     assert np.all(frame.ids == ID_BACKGROUND) and np.all(frame.depth == 0.0) and frame.sees_nothing
-    spec = CloudSpec(objects=(tool_id(0), ID_FLUID))
     with pytest.raises(EmptyToolError, match="sees nothing"):
-        build_cloud(frame, spec, _rng())
+        build_cloud(frame, TOOL_AND_WATER, _rng())
+
+
+def test_an_empty_tool_is_a_flag_where_allowed(scene, renderer):
+    frame = _sky_frame(scene, renderer)
     cloud = build_cloud(frame, CloudSpec(objects=(tool_id(0), ID_FLUID), allow_empty_tool=True), _rng())
     assert not cloud.tool_visible and len(cloud) == 0 and cloud.features().shape == (0, 5)
-    behind = Camera((0.0, 0.2, -1.0), (0.0, 0.2, -2.0))  # the tool is behind this camera
+
+
+def test_a_tool_behind_the_camera_is_an_empty_tool(scene, renderer):
+    scene.add_tool(Sphere(0.05), make_pose(position=(0, 0.2, 0)))
+    behind = Camera((0.0, 0.2, -1.0), (0.0, 0.2, -2.0))
     with pytest.raises(EmptyToolError, match="floor"):
-        build_cloud(renderer.render(behind, rgb=False), spec, _rng())
-    with pytest.raises(ValueError, match="capacity"):
-        renderer.render(Camera((0, 1, 1), (0, 0, 0), width=256, height=64))
-    with pytest.raises(TypeError, match="Camera"):
-        renderer.render("camera")
-    with pytest.raises(TypeError, match="Generator"):
-        build_cloud(frame, spec, 0)
+        build_cloud(renderer.render(behind, rgb=False), TOOL_AND_WATER, _rng())
+
+
+@pytest.mark.parametrize("camera, error, message", [
+    (Camera((0, 1, 1), (0, 0, 0), width=256, height=64), ValueError, "capacity"),
+    ("camera", TypeError, "Camera"),
+])
+def test_render_refuses_a_bad_camera(scene, renderer, camera, error, message):
+    with pytest.raises(error, match=message):
+        renderer.render(camera)
+
+
+def test_a_renderer_needs_a_positive_size(world):
     with pytest.raises(ValueError, match="max_width"):
         Renderer(world, 0, 64)
-    with pytest.raises(ValueError, match="has 1 tool"):
-        build_cloud(frame, CloudSpec(objects=(tool_id(0), tool_id(2))), _rng(), world)
-    with pytest.raises(ValueError, match="needs the world"):
-        build_cloud(frame, CloudSpec(objects=(tool_id(0),), tool_mode="full"), _rng())
+
+
+@pytest.mark.parametrize("spec, rng, with_world, error, message", [
+    (TOOL_AND_WATER, 0, False, TypeError, "Generator"),
+    (CloudSpec(objects=(tool_id(0), tool_id(2))), None, True, ValueError, "has 1 tool"),
+    (CloudSpec(objects=(tool_id(0),), tool_mode="full"), None, False, ValueError, "needs the world"),
+])
+def test_build_cloud_refuses_bad_arguments(scene, renderer, world, spec, rng, with_world, error, message):
+    frame = _sky_frame(scene, renderer)
+    with pytest.raises(error, match=message):
+        build_cloud(frame, spec, _rng() if rng is None else rng, *([world] if with_world else []))
 
 
 def _pour_scene(world):

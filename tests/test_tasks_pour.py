@@ -34,18 +34,25 @@ def snapshot(env):
 
 
 # --- registry and config -------------------------------------------------------------------------
-def test_unknown_task_and_key_list_the_valid_ones():
+def test_an_unknown_task_lists_the_valid_ones():
     with pytest.raises(KeyError, match="PourWater-3D"):
         tasks.make("PourWater-2D")
-    with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.horizn'; valid keys here: .*horizon"):
-        tasks.task_config("PourWater-3D", horizn=5)
-    with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.scene.gapp'.*gap"):
-        tasks.task_config("PourWater-3D", **{"scene.gapp": [0.1, 0.2]})
-    for bad in ("oops", ["a", "b"], {"lo": 0.1}):
-        with pytest.raises(ValueError, match="'PourWater-3D.scene.gap' must be a list"):
-            tasks.task_config("PourWater-3D", **{"scene.gap": bad})
-    with pytest.raises(ValueError, match="'PourWater-3D.horizon' must be a number"):
-        tasks.task_config("PourWater-3D", horizon="long")
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"horizn": 5}, "unknown config key 'PourWater-3D.horizn'; valid keys here: .*horizon"),
+    ({"scene.gapp": [0.1, 0.2]}, "unknown config key 'PourWater-3D.scene.gapp'.*gap"),
+    ({"scene.gap": "oops"}, "'PourWater-3D.scene.gap' must be a list"),
+    ({"scene.gap": ["a", "b"]}, "'PourWater-3D.scene.gap' must be a list"),
+    ({"scene.gap": {"lo": 0.1}}, "'PourWater-3D.scene.gap' must be a list"),
+    ({"horizon": "long"}, "'PourWater-3D.horizon' must be a number"),
+])
+def test_a_bad_task_override_says_which_key(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        tasks.task_config("PourWater-3D", **overrides)
+
+
+def test_task_overrides_merge_over_the_inherited_config():
     cfg = tasks.task_config("PourWater-6D", **{"scene.gap": [0.1, 0.1]})
     assert cfg["action_dims"] == [0, 1, 2, 3, 4, 5] and cfg["scene"]["gap"] == [0.1, 0.1]
     assert cfg["scene"]["start_pose"]["tilt_y"][1] == pytest.approx(np.pi / 4)

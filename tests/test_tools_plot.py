@@ -58,26 +58,27 @@ def test_normalized_and_single_run_default_output(tmp_path, capsys):
     assert (tmp_path / "one" / "training.png").is_file()
 
 
-def test_bad_input_messages(tmp_path, capsys):
+@pytest.mark.parametrize("metrics, message", [
+    (None, "no such run directory"),
+    ("absent", "metrics.jsonl: missing"),
+    ("", "has not finished an epoch"),
+    ("{broken\n", "metrics.jsonl:1: not a JSON line"),
+])
+def test_a_bad_run_directory_is_a_usage_error_that_says_why(tmp_path, capsys, metrics, message):
+    run = tmp_path / "run"
+    if metrics is not None:
+        run.mkdir()
+        if metrics != "absent":
+            (run / "metrics.jsonl").write_text(metrics)
     with pytest.raises(SystemExit) as e:
-        plot.main([str(tmp_path / "missing")])
-    assert e.value.code == 2 and "no such run directory" in capsys.readouterr().err
-    (tmp_path / "empty").mkdir()
-    with pytest.raises(SystemExit):
-        plot.main([str(tmp_path / "empty")])
-    assert "metrics.jsonl: missing" in capsys.readouterr().err
-    (tmp_path / "empty" / "metrics.jsonl").write_text("")
-    with pytest.raises(SystemExit):
-        plot.main([str(tmp_path / "empty")])
-    assert "has not finished an epoch" in capsys.readouterr().err
-    (tmp_path / "empty" / "metrics.jsonl").write_text("{broken\n")
-    with pytest.raises(SystemExit):
-        plot.main([str(tmp_path / "empty")])
-    assert "metrics.jsonl:1: not a JSON line" in capsys.readouterr().err
-    run = write_run(tmp_path / "ok")
-    with pytest.raises(SystemExit):
-        plot.main([run, "--out", str(tmp_path / "plot.pdf")])
-    assert ".png" in capsys.readouterr().err
+        plot.main([str(run)])
+    assert e.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_an_unsupported_output_format_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        plot.main([write_run(tmp_path / "ok"), "--out", str(tmp_path / "plot.pdf")])
+    assert e.value.code == 2 and ".png" in capsys.readouterr().err
 
 
 def test_run_without_evaluations_still_plots_losses(tmp_path):
