@@ -104,71 +104,102 @@ def test_train_cli_refuses_an_unknown_override(tmp_path):
         tfn_train.main(["--config", _config(tmp_path), "bogus=1"])
 
 
-def test_checkpoint_errors(tmp_path):
-    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
-    run = tmp_path / "run"
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One trained run of the fake task (1 epoch), shared by the checkpoint tests: -> (run dir,
+    the raw payload of its best.pt without its path)."""
+    tmp = tmp_path_factory.mktemp("trained")
+    tfn_train.main(["--config", _config(tmp, epochs=1)])
+    payload = checkpoint.load_raw(str(tmp / "run" / "best.pt"))
+    payload.pop("path")
+    return tmp / "run", payload
+
+
+def test_a_missing_checkpoint_is_file_not_found(tmp_path):
     with pytest.raises(FileNotFoundError):
         checkpoint.load_policy(str(tmp_path / "none.pt"))
+
+
+def test_a_checkpoint_of_another_task_spec_is_refused(trained):
+    run, _ = trained
     with pytest.raises(ValueError, match="differs in"):
         checkpoint.load_policy(str(run / "best.pt"), TaskSpec("PourWater-3D", ["tool", "target"], [0, 1, 5]))
-    payload = checkpoint.load_raw(str(run / "best.pt"))
-    payload["config"]["policy"]["method"] = "directvector"
-    payload.pop("path")
-    torch.save(payload, tmp_path / "other.pt")
+
+
+def test_weights_of_another_method_are_refused(tmp_path, trained):
+    _, payload = trained
+    other = json.loads(json.dumps(payload["config"]))
+    other["policy"]["method"] = "directvector"
+    torch.save(dict(payload, config=other), tmp_path / "other.pt")
     with pytest.raises(ValueError, match="other.pt: weights do not fit method .directvector.*another method or architecture"):
         checkpoint.load_policy(str(tmp_path / "other.pt"))
+
+
+def test_a_checkpoint_from_before_policy_precision_loads_as_fp32(tmp_path, trained):
+    _, payload = trained
     legacy = json.loads(json.dumps(payload["config"]))
     legacy["policy"].pop("precision")
-    legacy["policy"]["method"] = "toolflownet"
-    legacy["policy"]["bf16"] = False                  # a checkpoint from before policy.precision
+    legacy["policy"]["bf16"] = False
     torch.save(dict(payload, config=legacy), tmp_path / "legacy.pt")
     policy, loaded = checkpoint.load_policy(str(tmp_path / "legacy.pt"))
     assert loaded["config"]["policy"]["precision"] == "fp32" and policy.precision.name == "fp32"
+
+
+def test_a_file_of_another_format_is_refused(tmp_path):
     torch.save({"format": "something"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a tfn-checkpoint"):
         checkpoint.load_raw(str(tmp_path / "bad.pt"))
-    # a run directory refuses a different config
+
+
+def test_a_run_directory_refuses_another_config(tmp_path):
+    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
     with pytest.raises(ValueError, match="another config"):
         tfn_train.main(["--config", _config(tmp_path, epochs=1), "policy.dropout=0.1"])
 
 
-def test_a_checkpoint_never_selects_code(tmp_path):
+@pytest.mark.parametrize("section, key", [("eval", "env_factory"), ("data", "generator")])
+def test_a_checkpoint_that_names_code_is_refused_before_anything_runs(tmp_path, trained, section, key):
     """A checkpoint whose config names code ("os:system", with a shell command as its task) is
-    refused by evaluation and by the visualizer before anything runs; configs say the same at
-    load; the legacy default "tasks:make" still reads as "tasks"; a random-bytes checkpoint's
-    error does not pass on torch's advice to load it with weights_only=False."""
-    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
-    payload = checkpoint.load_raw(str(tmp_path / "run" / "best.pt"))
-    payload.pop("path")
+    refused by evaluation and by the visualizer; the command never runs."""
+    _, payload = trained
     marker = tmp_path / "pwned"
-    for key in (("eval", "env_factory"), ("data", "generator")):
-        hostile = json.loads(json.dumps(payload["config"]))
-        hostile[key[0]][key[1]] = "os:system"
-        bad = dict(payload, config=hostile, task=f"touch {marker}")
-        torch.save(bad, tmp_path / "hostile.pt")
-        with pytest.raises(ValueError, match="never name code"):
-            tfn_evaluate.evaluate(str(tmp_path / "hostile.pt"), episodes=1)
-        assert not marker.exists()
+    hostile = json.loads(json.dumps(payload["config"]))
+    hostile[section][key] = "os:system"
+    torch.save(dict(payload, config=hostile, task=f"touch {marker}"), tmp_path / "hostile.pt")
+    with pytest.raises(ValueError, match="never name code"):
+        tfn_evaluate.evaluate(str(tmp_path / "hostile.pt"), episodes=1)
     from tools import flowviz
     with pytest.raises((ValueError, flowviz.FlowvizError), match="never name code"):
         flowviz.PolicyRollout(str(tmp_path / "hostile.pt"), None)
     assert not marker.exists()
+
+
+def test_a_config_that_names_code_is_refused_at_load():
     with pytest.raises(ValueError, match="never name code"):
         load_config(None, ["eval.env_factory=os:system"])
+
+
+def test_an_unknown_env_factory_is_refused():
     with pytest.raises(ValueError, match="unknown env factory 'nobody'"):
         tfn_rollout.make_env("nobody", "PourWater-3D")
+
+
+def test_the_legacy_factory_name_reads_as_the_registered_one():
     assert load_config(None, ["eval.env_factory=tasks:make"]).eval.env_factory == "tasks"
+
+
+def test_random_bytes_do_not_pass_on_torchs_advice(tmp_path):
+    """The error names the file and never suggests loading it with weights_only=False."""
     (tmp_path / "random.pt").write_bytes(np.random.default_rng(0).bytes(4096))
     with pytest.raises(ValueError) as info:
         checkpoint.load_raw(str(tmp_path / "random.pt"))
     assert "random.pt" in str(info.value) and "weights_only=False" not in str(info.value)
 
 
-def test_checkpoint_loader_survives_random_and_truncated_bytes(tmp_path):
+def test_checkpoint_loader_survives_random_and_truncated_bytes(tmp_path, trained):
     """Fuzz (bounded: 30 inputs): random bytes and truncations of a valid checkpoint give a
     ValueError naming the file, never another exception, and never torch's weights_only advice."""
-    tfn_train.main(["--config", _config(tmp_path, epochs=1)])
-    data = (tmp_path / "run" / "best.pt").read_bytes()
+    data = (trained[0] / "best.pt").read_bytes()
     rng = np.random.default_rng(1)
     cases = [rng.bytes(int(rng.integers(0, 2048))) for _ in range(10)]
     cases += [data[:int(rng.integers(0, len(data)))] for _ in range(20)]
