@@ -6,12 +6,11 @@ world frame y up; actions in the convention of docs/interfaces.md.
 """
 import os
 
-# Threads that wait at OpenMP barriers must sleep, not spin: on a shared 2-vCPU machine a spinning
-# torch thread took 20x longer per step (measured: 961 vs 46-56 ms). But a short spin first
-# (GOMP_SPINCOUNT, ~10-50 us here) saves the futex sleep and wake-up between the ~100 small ops of
-# one act(): inference median 18.7-20.9 ms against 20.1-28.3 ms in 5 alternating runs, sys time
-# 0.8 against 2.0 ms per call, training step and rollout steps unchanged. Only effective if tfn
-# is imported before torch initialises OpenMP; set the variables yourself to override.
+# Threads that wait at OpenMP barriers sleep instead of spinning: on a machine shared with other
+# work (the simulator's threads, other processes) a spinning torch thread steals the cores the
+# others need. A short spin first (GOMP_SPINCOUNT) saves the sleep and wake-up between the ~100
+# small ops of one act(). Figures: docs/performance.md. Only effective if tfn is imported before
+# torch initialises OpenMP; set the variables yourself to override.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("GOMP_SPINCOUNT", "10000")
 
