@@ -52,7 +52,7 @@ OVERLAY_FLOW_SCALE = 10.0   # arrows drawn 10x the per-inner-step flow: ~0.08 m 
 
 def _overlay(frames: list, steps: list, camera) -> list:
     """frames[t] shows the state steps[t] acted from; draw its cloud and executed flow on it."""
-    from fluidsim.overlay import overlay_step
+    from .overlay import overlay_step
 
     out = list(frames)
     for t, step in enumerate(steps):

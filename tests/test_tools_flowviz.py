@@ -4,12 +4,15 @@ The dataset: a box-shaped tool cloud (class 0) moved by a known action about its
 a target cloud (class 1) and some "water" (class 2), written with tasks.dataset's writer.
 """
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from fluidsim.overlay import FLOW_COLORS
 from fluidsim.pointcloud import tool_flow
 from tasks.dataset import DatasetWriter
+from tasks.overlay import FLOW_COLORS
 from tools import flowviz
 
 CLASS_NAMES = ["tool", "target", "water"]
@@ -91,7 +94,7 @@ def test_png_is_rendered_offscreen_with_arrows_where_the_tool_is(dataset, tmp_pa
     assert magenta.sum() - inside <= 0.02 * magenta.sum()   # arrows only there
 
 
-def test_numpy_renderer_draws_the_same_view(dataset, tmp_path, capsys):
+def test_numpy_renderer_draws_the_ground_truth_arrows(dataset, tmp_path, capsys):
     from PIL import Image
     png = tmp_path / "numpy.png"
     code, out, err = _run(capsys, "--data", dataset, "--step", 0, "--png", png, "--size", "320x240",
@@ -100,6 +103,26 @@ def test_numpy_renderer_draws_the_same_view(dataset, tmp_path, capsys):
     assert "rendered by numpy" in out and "x 10" in out
     img = np.asarray(Image.open(png).convert("RGB"))
     assert _near(img[80:], FLOW_COLORS["ground_truth"], 10).sum() > 100
+
+
+def test_overlay_renderer_ends_every_arrow_where_the_view_camera_projects_it(dataset):
+    scene = flowviz.data_scene(flowviz.open_dataset(dataset), 0, 1)
+    scene.scale = 10.0
+    cam = flowviz.view_camera(scene, 320, 240)
+    img = flowviz.render_overlay(scene, cam)
+    tool = scene.layers[0]
+    uv, _ = cam.project(tool.points + scene.scale * tool.flow)
+    u, v = np.floor(uv).astype(int).T
+    assert np.all(img[v, u] == np.asarray(FLOW_COLORS["ground_truth"], np.uint8))
+
+
+def test_module_runs_as_a_command():
+    import os
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-m", "tools.flowviz", "--help"], capture_output=True, text=True,
+                         cwd=root, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "--renderer {auto,open3d,numpy}" in out.stdout and "--render-child" not in out.stdout
 
 
 def test_ply_round_trips_one_segment_per_tool_point(dataset, tmp_path, capsys):
@@ -133,7 +156,11 @@ def test_html_page_holds_the_traces(dataset, tmp_path, capsys):
     (["--step", 7], "--step 0..2"),
     (["--step", -1], "count from 0"),
     (["--scale", -2], "--scale must be a positive"),
-])
+    (["--size", "big"], "--size must look like 960x720"),
+    (["--size", "0x10"], "--size must look like 960x720"),
+    (["--view", "1,2"], "--view like 0.3,0.5,1"),
+    (["--view", "0,0,0"], "--view like 0.3,0.5,1"),
+], ids=["episode", "step", "negative_step", "scale", "size_text", "size_zero", "view_2d", "view_zero"])
 def test_missing_dataset_step_says_what_to_pass(dataset, tmp_path, capsys, args, hint):
     code, _, err = _run(capsys, "--data", dataset, *args, "--ply", tmp_path / "x.ply")
     assert code == 2 and hint in err and "Traceback" not in err
@@ -147,7 +174,7 @@ def test_missing_dataset_folder(tmp_path, capsys):
 def test_no_display_without_file_outputs(dataset, capsys, monkeypatch):
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    monkeypatch.setattr(flowviz.sys, "platform", "linux")
+    monkeypatch.setattr(sys, "platform", "linux")
     code, _, err = _run(capsys, "--data", dataset, "--step", 0)
     assert code == 2
     assert "no display" in err and "--png FILE" in err and "--html FILE" in err
@@ -183,8 +210,10 @@ def test_checkpoint_of_another_task_is_refused(dataset, tmp_path, capsys):
     ckpt = _checkpoint(tmp_path / "other.pt", "FakePlace-3D", ["tool", "target"])
     code, _, err = _run(capsys, "--data", dataset, "--checkpoint", ckpt, "--png", tmp_path / "x.png")
     assert code == 2 and "checkpoint of task 'FakePlace-3D'" in err and "Traceback" not in err
-    # a rollout of a task the task package does not provide
-    ckpt = _checkpoint(tmp_path / "unknown.pt", "Synthetic-3D", CLASS_NAMES)
+
+
+def test_rollout_of_a_task_without_an_env_is_refused(tmp_path, capsys):
+    ckpt = _checkpoint(tmp_path / "unknown.pt", "Synthetic-3D", CLASS_NAMES)   # the task package has no such env
     code, _, err = _run(capsys, "--checkpoint", ckpt, "--seed", 0, "--ply", tmp_path / "x.ply")
     assert code == 2 and "cannot make the env of task 'Synthetic-3D'" in err
 
@@ -258,25 +287,31 @@ def test_window_steps_through_time_by_keys(dataset, capsys, monkeypatch):
     assert "has 3 step(s), no step 3" in out and "arrows x 10" in out
 
 
-def test_failed_offscreen_renderer_falls_back_and_says_so(dataset, tmp_path, capsys, monkeypatch):
-    import subprocess
-    from PIL import Image
-
-    def broken(cmd, **kw):   # what a machine without a usable Vulkan/EGL stack looks like
+@pytest.fixture
+def broken_offscreen(monkeypatch):
+    """The render child fails as on a machine without a usable Vulkan/EGL stack."""
+    def broken(cmd, **kw):
         return subprocess.CompletedProcess(cmd, -11, "", "Segmentation fault (core dumped)")
-    monkeypatch.setattr(flowviz.subprocess, "run", broken)
+    monkeypatch.setattr(subprocess, "run", broken)
+
+
+def test_failed_offscreen_renderer_falls_back_and_says_so(dataset, tmp_path, capsys, broken_offscreen):
+    from PIL import Image
     png = tmp_path / "fallback.png"
     code, out, err = _run(capsys, "--data", dataset, "--png", png, "--size", "320x240")
     assert code == 0 and "rendered by numpy" in out
     assert "Open3D offscreen rendering failed" in err and "numpy fallback" in err
     img = np.asarray(Image.open(png).convert("RGB"))
     assert _near(img[80:], FLOW_COLORS["ground_truth"], 10).sum() > 100
-    code, _, err = _run(capsys, "--data", dataset, "--png", png, "--renderer", "open3d")
+
+
+def test_failed_offscreen_renderer_asked_for_by_name_is_an_error(dataset, tmp_path, capsys, broken_offscreen):
+    code, _, err = _run(capsys, "--data", dataset, "--png", tmp_path / "x.png", "--renderer", "open3d")
     assert code == 2 and "EGL_PLATFORM=surfaceless" in err and "--renderer numpy" in err
 
 
 def test_policy_hook_predict_flow_is_used_when_present():
-    """A policy with the requested hook `predict_flow(obs) -> dict` (see tools/flowviz.policy_layers)."""
+    """A policy with the requested hook `predict_flow(obs) -> dict` (see tools.flowviz.data.policy_layers)."""
     pytest.importorskip("torch")
     pts = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.5, 0.5, 0.5]])
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])   # 90 degrees about z

@@ -3,9 +3,11 @@
     python -m tfn.evaluate --checkpoint PATH [--episodes N] [--seed S] [--video] [--json]
 
 PATH is a checkpoint file or a run directory (its best.pt). Episodes use seeds S .. S + N - 1
-(default: the run's held-out evaluation seeds). `--video` writes one MP4 per episode next to the
-checkpoint (needs an env that renders `rgb_array` frames). With `--json` the last line is a JSON
-object with `success_rate` and `episodes`.
+(default: the run's held-out evaluation seeds). `--video` writes one MP4 per episode to videos/
+next to the checkpoint (tasks.video.write_video: a GIF where ffmpeg cannot write the MP4), each
+frame overlaid with the cloud the policy saw, its predicted flow and the flow of the SVD's
+transform (tasks.overlay); it needs an env that renders `rgb_array` frames. With `--json` the
+last line is a JSON object with `success_rate`, `episodes` (and `videos`, the files written).
 """
 from __future__ import annotations
 
@@ -14,15 +16,22 @@ import json
 import os
 import sys
 
+from tasks.video import write_video
+
 from .checkpoint import load_policy, load_raw
 from .config import config_from_dict
 from .perf import tune_malloc
 from .policies import TaskSpec
 from .rollout import make_env, run_episodes, spec_field, success_rate
 
+DEFAULT_VIDEO_FPS = 10.0   # frames per second of a video when the env's metadata names no render_fps
+
 
 def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None = None,
              video: bool = False, progress: bool = True) -> dict:
+    """Roll the checkpoint's policy out for `episodes` seeds from `seed` (defaults: the run's eval
+    settings); -> the summary dict that `--json` prints. `progress` is accepted for callers that
+    pass it; evaluation prints no progress bar."""
     payload = load_raw(checkpoint_path)
     cfg = config_from_dict(payload["config"])
     extra = {"render_mode": "rgb_array"} if video else {}
@@ -37,22 +46,29 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
     frames: list = []
     on_frame = frames.append if video else None
     act = (lambda obs, info: policy.act(obs)) if not video else _overlaying_actor(policy, env, frames)
-    results = []
+    fps = float((getattr(env, "metadata", None) or {}).get("render_fps") or DEFAULT_VIDEO_FPS)
+    results, videos = [], []
     for s in seeds:
         frames.clear()
         results += run_episodes(env, act, [s], cfg.eval.max_steps, on_frame, False)
         if video:
-            _write_video(frames, os.path.join(os.path.dirname(payload["path"]), "videos", f"episode_{s}.mp4"))
+            if not frames or frames[0] is None:
+                raise ValueError("the env returned no frames from render(); --video needs an env that renders "
+                                 "render_mode='rgb_array' frames")
+            path = os.path.join(os.path.dirname(payload["path"]), "videos", f"episode_{s}.mp4")
+            videos.append(write_video(path, frames, fps))
     env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
             "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
-            "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results, **policy.precision.as_dict()}
+            "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results, **policy.precision.as_dict(),
+            **({"videos": videos} if video else {})}
 
 
 def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
     """act(obs, info) that also draws, on the frame of the state it acts from (the last one
-    appended by run_episodes), the cloud the policy saw, its predicted flow and the SVD's flow."""
-    from fluidsim.overlay import overlay_prediction
+    appended by run_episodes), the cloud the policy saw, its predicted flow and the SVD's flow.
+    scale: arrow length drawn per metre of flow, fixed for the whole video."""
+    from tasks.overlay import overlay_prediction   # only with --video: it loads PIL and the simulator
 
     camera = getattr(getattr(env.unwrapped, "observer", None), "video_camera", None)
 
@@ -63,14 +79,6 @@ def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
         return prediction["action"]
 
     return act
-
-
-def _write_video(frames, path: str) -> None:
-    if not frames or frames[0] is None:
-        raise ValueError("the env returned no frames from render(); --video needs render_mode='rgb_array'")
-    import imageio.v2 as imageio
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    imageio.mimwrite(path, frames, fps=10)
 
 
 def main(argv: list[str] | None = None) -> int:
