@@ -61,9 +61,8 @@ def initialized_arch() -> str | None:
 
 def serial_short_loops() -> bool:
     """Whether kernels run their short loops (copies, counts, a few tools) on one thread: on the
-    CPU a parallel loop costs tens of microseconds of thread-pool wake-ups (a futex round trip
-    between two vCPUs is ~40 us), more than these loops take (a few microseconds for 5k
-    particles). A GPU runs them in parallel."""
+    CPU a parallel loop costs tens of microseconds of thread-pool wake-ups, more than these loops
+    take (microseconds, even for thousands of particles). A GPU runs them in parallel."""
     return _initialized_arch in (None, "cpu")
 
 

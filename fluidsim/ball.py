@@ -44,7 +44,7 @@ class FloatingBall:
     def _write_state(self, active: ti.i32, state: ti.types.ndarray(dtype=ti.f32, ndim=1),
                      table: ti.types.ndarray(dtype=ti.f32, ndim=1), with_table: ti.i32):
         """Ball state (radius, mass, kernel radius, centre, velocity) and, with_table, its curvature
-        table in one kernel (from Python each first field write compiles an accessor: ~4 ms)."""
+        table in one kernel (from Python, each first write to a field compiles an accessor of its own)."""
         self.active[None] = active
         self.radius[None] = state[0]
         self.mass[None] = state[1]

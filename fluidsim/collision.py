@@ -6,6 +6,9 @@ part pair and one vectorised numpy test covers them all), exact for spheres agai
 spheres, and approximate (surface samples against the other shape's SDF) when a mesh is involved.
 Tasks call it several times per inner step to clip a move to its largest legal fraction, so it is
 kept to a few numpy calls. Poses are 4x4 T_world_local, metres.
+
+Solids against solids, on the host; how fluid particles collide with solids (per particle, in
+Taichi, inside the solver's kernels) is `fluidsim.boundary`.
 """
 from __future__ import annotations
 

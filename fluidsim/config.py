@@ -39,8 +39,8 @@ class SimConfig:
     """Tensile-instability term strength as a fraction of the rest-lattice lambda scale (no unit)."""
     scorr_n: int = 4
     """Exponent of the s_corr term, 1 to 15 (Macklin and Mueller 2013 use 4). Compiled into the
-    correction kernel (its power unrolled: ~1.5% of a 5k-particle step against a runtime exponent),
-    so a config with another exponent compiles that kernel once more."""
+    correction kernel (its power unrolled into a few products instead of a pow call in the
+    innermost loop), so a config with another exponent compiles that kernel once more."""
     scorr_dq: float = 0.3
     """Reference distance of s_corr as a fraction of h (Macklin and Mueller: 0.1-0.3)."""
     xsph_viscosity: float = 0.01

@@ -98,10 +98,9 @@ class FastKernel:
             fast = False  # a return value is read back after a sync: Taichi's call
         self.fast = bool(fast)
 
-    def __call__(self, *args) -> None:
+    def __call__(self, *args):
         if not self.fast:
-            self._bound(*args)
-            return
+            return self._bound(*args)   # Taichi's call, its return value included
         if len(args) != self._arity:
             raise TypeError(f"{self.name}: takes {self._arity} arguments, got {len(args)}")
         key = tuple(args[p] for p in self._templates)

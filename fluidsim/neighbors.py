@@ -13,21 +13,19 @@ candidate of the cells around its own once and tests it against all its particle
 turns the lanes into one 8-wide vector), so the candidate loops, whose short variable trip counts
 cost more than their arithmetic, run once per group instead of once per particle. With cells of
 side h (the default; ~6 particles each at rest density) a group checks 27 cells; one particle alone
-with cells of h/2 would check 125 smaller ones, 94 candidates in 25 ranges: the group's way took
-half the time of the per-particle one at 5k particles (a microbenchmark of the build alone, one
-thread: 0.88 ms against 1.76 ms). Every particle's list holds the same neighbours in the same
-order whichever group it falls in: columns of cells in a fixed order, candidates in sorted order.
+with cells of h/2 would check 125 smaller ones, 94 candidates in 25 ranges, each range a loop of
+its own (docs/performance.md has the timings). Every particle's list holds the same neighbours in
+the same order whichever group it falls in: columns of cells in a fixed order, candidates in sorted
+order.
 
 Padding: each list is filled up to a multiple of `pad_width` entries with a sentinel particle (an
 index whose state the solver keeps far from everything, so every kernel term of it is exactly
 zero). On the CPU, LLVM's loop vectorizer turns the solver's neighbour loops into 8-wide vector
 code, with a scalar remainder for the last `length % 8` entries; padded to a multiple of 8 the
-lists never take that remainder (2x per pass, measured). The loops run to `length(i)`, which is
-bounded by the list capacity, a compile-time constant below 128: with that bound LLVM knows the trip
-count is small and does not interleave the vector body 4 times (a body that would only run for
-lengths of 32 and more, so lists of ~21 real neighbours would need padding to 32; with padding to 8
-instead, 0.93-1.19e6 -> 1.23-1.25e6 particle-substeps/s at 5k, alternating runs). On GPUs the width
-is 1 (no padding): a thread per particle gains nothing from it.
+lists never take that slower remainder. The loops run to `length(i)`, which is bounded by the list
+capacity, a compile-time constant below 128: with that bound LLVM knows the trip count is small and
+does not interleave the vector body 4 times (a body that would only run for lengths of 32 and more,
+so lists of ~21 real neighbours would need padding to 32, most of it sentinel terms). On GPUs the width is 1 (no padding): a thread per particle gains nothing from it.
 """
 
 import numpy as np
@@ -200,7 +198,7 @@ class NeighborGrid:
                         most = ti.max(most, lane_k[u])
                         self.count[lane_id[u]] = ti.min(lane_k[u], self.max_neighbors)
                 # Padding in runtime loops over the group, reading the counts back: one copy of its
-                # code (LANES copies took Taichi's compiler seconds more, measured). At most
+                # code (LANES unrolled copies add to the first step's compile time). At most
                 # MAX_PAD_WIDTH - 1 stores, branch-free: those past the padded length go to the
                 # scratch row (a loop to the padded length is vectorised by LLVM: more code to load).
                 pad = self.pad_width[None]

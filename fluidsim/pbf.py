@@ -1,18 +1,24 @@
-"""Position Based Fluids (Macklin and Mueller 2013), one kernel per stage of Algorithm 1.
+"""Position Based Fluids (Macklin and Mueller 2013): the solver's stages, named after Algorithm 1.
 
-Per substep: `predict` (gravity, x* = x + dt v, collisions), neighbour lists (`NeighborGrid`),
-`iterations` x (`compute_lambda`, `apply_correction` with s_corr and collisions), `finalize`
-(tool friction, v = (x* - x) / dt; in the last correction's loop), then `compute_vorticity` (with
-the XSPH sum) and `apply_viscosity` (vorticity confinement, optional cohesion). The solver works with
-number density (1/m^3): C_i = rho_i/rho0 - 1. Particle count n is a kernel argument, never a
-compile-time constant. All sums run over a particle's own neighbour list in a fixed order, so
-results are bit-reproducible on one backend.
+One substep (`PBFSolver.substep`), stage by stage:
+
+1. `apply_forces_and_predict`: v += dt g, x* = x + dt v, collision response at x*.
+2. `find_neighbours`: each particle's list of neighbours within h at x* (`fluidsim.neighbors`).
+3. `iterations` times (`solver_iteration`): `calculate_lambda`, then `apply_delta_p_and_collide`
+   (delta p with the s_corr tensile-instability term, collision response, x* += delta p).
+4. `update_velocity_and_position` (tool friction, v = (x* - x) / dt, x = x*), in the last
+   iteration's loop.
+5. `vorticity_and_xsph_viscosity`: `compute_vorticity_and_xsph` (omega and the XSPH-smoothed
+   velocity), then `apply_confinement_and_cohesion`.
+
+The solver works with number density (1/m^3): C_i = rho_i/rho0 - 1. Solids enter as ghost fluid
+(`fluidsim.boundary`). Particle count n is a kernel argument, never a compile-time constant. All
+sums run over a particle's own neighbour list in a fixed order, so results are bit-reproducible on
+one backend.
 
 Every neighbour loop computes its pair terms (`kernel_pair`) from positions rather than reading a
 stored per-pair cache: with no stores in the loop and no branches, LLVM vectorises it, and the lists
-are padded with a sentinel so that the vector code runs (see `fluidsim.neighbors`). (A cache filled
-by compute_lambda through local arrays, the one store LLVM can prove harmless there, cost lambda
-more than it saved the other loops: measured.)
+are padded with a sentinel so that the vector code runs (see `fluidsim.neighbors`).
 """
 
 import math
@@ -22,11 +28,11 @@ import taichi as ti
 
 from .backend import initialized_arch, serial_short_loops
 from .ball import FloatingBall
+from .boundary import Boundary
 from .config import SimConfig
 from .launch import FastKernel
 from .neighbors import CPU_PAD_WIDTH, NeighborGrid
-from .sdf import BIG, ShapeTable, cross, dot, length, vec3
-from .shapes import KIND_MESH
+from .sdf import ShapeTable, cross, dot, length, vec3
 
 SCORR_N_BITS = 4
 """s_corr exponents up to 2**SCORR_N_BITS - 1 (SimConfig checks it)."""
@@ -47,6 +53,9 @@ def static_power(base, n: ti.template()):
 
 @ti.data_oriented
 class PBFSolver:
+    """The particle state (fields sized by SimConfig's capacities) and the substep's kernels; the
+    World drives it (`fluidsim.world`)."""
+
     def __init__(self, cfg: SimConfig) -> None:
         n_max = cfg.max_particles
         self.shapes = ShapeTable(cfg.max_tools, cfg.mesh_voxels)
@@ -72,38 +81,27 @@ class PBFSolver:
         self.lam = ti.field(ti.f32, shape=slots)
         self.density = ti.field(ti.f32, shape=n_max)           # number density, last iteration
         self.omega = ti.Vector.field(3, ti.f32, shape=slots)
-        self.omega_norm = ti.field(ti.f32, shape=slots)        # |omega|, gathered by viscosity
+        self.omega_norm = ti.field(ti.f32, shape=slots)        # |omega|, gathered by the confinement
         self._far = np.asarray(cfg.domain_hi, np.float32) + 1e4   # m; v, lambda and omega stay 0 there
         # Gradient of the solid-boundary density at each particle (all solids; the ball's share).
         self.boundary_grad = ti.Vector.field(3, ti.f32, shape=n_max)
         self.boundary_grad_ball = ti.Vector.field(3, ti.f32, shape=n_max)
-        # Skipping far tools: at predict, each particle's distance to the analytic tools less the
-        # reach of every tool term (`sdf_slack`, m) at `sdf_anchor`. SDFs are 1-Lipschitz, so while
-        # a particle stays within that slack of its anchor (tools do not move within a substep) every
-        # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
-        self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
-        self.sdf_slack = ti.field(ti.f32, shape=n_max)
-        # Distance (m) to the nearest analytic tool where compute_lambda last evaluated them (-BIG
-        # where it skipped them as far: no bound): lets the correction's collisions skip tools it
-        # cannot reach.
-        self.tool_gap = ti.field(ti.f32, shape=n_max)
-        self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
-        self.lo = ti.Vector(list(cfg.domain_lo))
-        self.hi = ti.Vector(list(cfg.domain_hi))
         self.capacity = n_max
         # Runtime scalars (0-d fields): a new config changes values, not the compiled kernels (but
         # for SimConfig.scorr_n, a compile-time exponent).
         self.k = {name: ti.field(ti.f32, shape=()) for name in self.CONSTANTS}
+        self.boundary = Boundary(n_max, self.shapes, self.ball, self.k, cfg.domain_lo, cfg.domain_hi)
         self.configure(cfg)
         # The kernels of every substep, through the short launch path on the CPU (fluidsim.launch).
         cpu = initialized_arch() == "cpu"
-        self._begin_substep = FastKernel(self.begin_substep, cpu)
-        self._iterate = FastKernel(self.iterate, cpu)
-        self._end_substep = FastKernel(self.end_substep, cpu)
+        self._predict_and_find_neighbours = FastKernel(self.predict_and_find_neighbours, cpu)
+        self._solver_iteration = FastKernel(self.solver_iteration, cpu)
+        self._vorticity_and_xsph_viscosity = FastKernel(self.vorticity_and_xsph_viscosity, cpu)
         self._sort_particles = FastKernel(self.sort_particles, cpu)
         # One attribute for `substep`: every attribute read on a data-oriented object goes through
-        # Taichi's __getattribute__ (~1.5 us each here).
-        self._substep_kernels = (self._begin_substep, self._iterate, self._end_substep)
+        # Taichi's __getattribute__, a Python call per read.
+        self._substep_kernels = (self._predict_and_find_neighbours, self._solver_iteration,
+                                 self._vorticity_and_xsph_viscosity)
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
@@ -114,14 +112,14 @@ class PBFSolver:
     def _write_constants(self, values: ti.types.ndarray(dtype=ti.f32, ndim=1),
                          far: ti.types.ndarray(dtype=ti.f32, ndim=1)):
         """All runtime constants and the sentinel's parking place in one kernel (from Python, the
-        first write to each 0-d field compiles an accessor of its own: ~4 ms each in a new process)."""
+        first write to each 0-d field would compile an accessor of its own in a new process)."""
         for t in ti.static(range(len(self.CONSTANTS))):
             self.k[self.CONSTANTS[t]][None] = values[t]
         p = vec3(far[0], far[1], far[2])
         self.x[self.sentinel] = p
         for row in ti.static(range(2)):
             self.pred[row, self.sentinel] = p
-        self.skip_far_tools[None] = 1
+        self.boundary.skip_far_tools[None] = 1
 
     def configure(self, cfg: SimConfig) -> None:
         d = cfg.derived()
@@ -135,124 +133,7 @@ class PBFSolver:
         assert set(values) == set(self.CONSTANTS)
         self._write_constants(np.array([values[name] for name in self.CONSTANTS], np.float32), self._far)
 
-    # --- solid boundaries as ghost fluid ------------------------------------------------------
-    @ti.func
-    def ghost_density(self, dist):
-        """Density (and its derivative along the outward normal) that a half-space of ghost fluid
-        behind a solid surface at distance `dist` gives: lattice planes at (k + 1/2) spacing behind
-        the surface, each plane integrated analytically: P(z) = pi c6 (h^2 - z^2)^4 / (4 s^2)."""
-        h = self.k["h"][None]
-        s = self.k["spacing"][None]
-        c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
-        rho, drho = 0.0, 0.0
-        for k in range(3):  # a runtime loop: one copy of the code at each of the callers
-            z = ti.max(dist, 0.0) + (k + 0.5) * s
-            if z < h:
-                a = h * h - z * z
-                rho += 0.25 * c * a * a * a * a
-                drho += -2.0 * c * z * a * a * a
-        return rho, drho
-
-    @ti.func
-    def boundary_density(self, i, p):
-        """Ghost density at p from every tool, the ball, the floor and the box walls, with its gradient
-        (all solids, and the ball's share kept apart for the two-way coupling)."""
-        h = self.k["h"][None]
-        rho = 0.0
-        grad = vec3(0.0, 0.0, 0.0)
-        grad_ball = vec3(0.0, 0.0, 0.0)
-        far = self.tools_far(i, p)
-        gap = -BIG if far else BIG   # far: the tools were not measured here (no bound from them)
-        for k in range(self.shapes.count[None]):
-            d, nrm, mesh = self.tool_distance(k, p, far)
-            if not mesh:
-                gap = ti.min(gap, d)
-            if d < h:
-                r, dr = self.ghost_density(d)
-                rho += r
-                grad += dr * nrm
-        self.tool_gap[i] = gap
-        if self.ball.active[None]:
-            off = p - self.ball.center[None]
-            dist = length(off)
-            d = dist - self.ball.radius[None]
-            if d < h and dist > 1e-9:
-                r, dr = self.ghost_density(d)
-                f, df = self.ball.curvature_factor(d)
-                rho += f * r
-                grad_ball = (f * dr + df * r) * off / dist
-                grad += grad_ball
-        lo, hi = self.lo, self.hi
-        if ti.min((p - lo).min(), (hi - p).min()) < h:  # most particles are far from every wall
-            for wall in range(6):  # the floor and the world box's walls (runtime loop: compact code)
-                a = wall // 2
-                lower = wall % 2 == 0
-                d = p[a] - lo[a] if lower else hi[a] - p[a]
-                if d < h:
-                    r, dr = self.ghost_density(d)
-                    rho += r
-                    grad[a] += dr if lower else -dr
-        return rho, grad, grad_ball
-
-    # --- collisions ------------------------------------------------------------------------------
-    @ti.func
-    def tool_distance(self, k, p, far):
-        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; an
-        analytic tool is not evaluated when `far` (tools_far) proves it out of reach: BIG then."""
-        mesh = self.shapes.kind[k] == KIND_MESH
-        d, nrm = BIG, vec3(0.0, 1.0, 0.0)
-        if mesh or not far:
-            d, nrm = self.shapes.sdf_normal(k, p)
-        return d, nrm, mesh
-
-    @ti.func
-    def tools_far(self, i, p):
-        """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
-        slack = self.sdf_slack[i]
-        d = p - self.sdf_anchor[i]
-        return slack > 0 and dot(d, d) < slack * slack
-
-    @ti.func
-    def project(self, i, p, record: ti.template(), moved=BIG):
-        """Push predicted position p of particle i out of every tool and the ball, into the box.
-        With `record` (at predict) also set the particle's far-tool slack and anchor. `moved` (m):
-        how far p is from where compute_lambda last measured the analytic tools (`tool_gap`); SDFs
-        are 1-Lipschitz, so if that gap less the move still exceeds the clearance (with 1 um for
-        rounding) no analytic tool can push p and none is evaluated."""
-        clearance = self.k["clearance"][None]
-        far = False
-        if ti.static(not record):
-            far = self.tools_far(i, p) or (self.skip_far_tools[None] == 1
-                                           and self.tool_gap[i] - moved > clearance + 1e-6)
-        slack = BIG
-        pushed = False
-        for k in range(self.shapes.count[None]):
-            d, nrm, mesh = self.tool_distance(k, p, far)
-            if not mesh:
-                slack = ti.min(slack, d)
-            if d < clearance:
-                p += (clearance - d) * nrm
-                pushed = True
-        if ti.static(record):
-            self.sdf_anchor[i] = p
-            # the farthest reach of a tool term: the ghost density (h) or the friction band
-            reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
-            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack - reach)
-        dp = self.ball.contact(p, clearance)
-        p += dp
-        if self.ball.active[None]:
-            self.ball.push[i] += dp
-        return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
-
-    # --- the stages of one substep -----------------------------------------------------------
-    @ti.func
-    def predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, serial: ti.template()):
-        ti.loop_config(serialize=serial)
-        for i in range(n):
-            v = self.v[i] + dt * vec3(gx, gy, gz)
-            self.v[i] = v
-            self.pred[0, i] = self.project(i, self.x[i] + dt * v, True)
-
+    # --- SPH kernels ---------------------------------------------------------------------------
     @ti.func
     def kernel_constants(self):
         """h (m), h^2 and the poly6 and spiky normalisations that kernel_pair takes."""
@@ -269,9 +150,27 @@ class PBFSolver:
         u = ti.max(h - r2 * inv_r, 0.0)
         return c6 * t * t * t, (cs * u * u * inv_r) * r
 
+    # --- the stages of one substep, in Algorithm 1's order -----------------------------------------
     @ti.func
-    def compute_lambda(self, n: ti.i32, src: ti.i32, serial: ti.template()):
-        """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11)."""
+    def apply_forces_and_predict(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32,
+                                 serial: ti.template()):
+        """v_i += dt g; x*_i = x_i + dt v_i, with collision response (`Boundary.project`, which also
+        records the far-tool bound the later stages use) into pred row 0."""
+        ti.loop_config(serialize=serial)
+        for i in range(n):
+            v = self.v[i] + dt * vec3(gx, gy, gz)
+            self.v[i] = v
+            self.pred[0, i] = self.boundary.project(i, self.x[i] + dt * v, True)
+
+    @ti.func
+    def find_neighbours(self, n: ti.i32, h: ti.f32, serial: ti.template()):
+        """Each particle's list of the particles within h of it at x* (pred row 0)."""
+        self.grid.build_lists(self.pred, n, h, serial)
+
+    @ti.func
+    def calculate_lambda(self, n: ti.i32, src: ti.i32, serial: ti.template()):
+        """lambda_i = -C_i / (sum_k |grad_k C_i|^2 + eps)  (Macklin and Mueller, Eqs. 1-11), the
+        density including the solids' ghost fluid (`Boundary.density`), at pred row `src`."""
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         eps = self.k["epsilon"][None]
@@ -287,7 +186,7 @@ class PBFSolver:
                 rho += w
                 grad_i += g
                 sum_sq += dot(g, g)
-            rho_b, grad_b, grad_ball = self.boundary_density(i, pi)
+            rho_b, grad_b, grad_ball = self.boundary.density(i, pi)
             rho += rho_b
             grad_i += grad_b  # ghosts do not move: they add to grad_i only
             self.boundary_grad[i] = grad_b
@@ -299,14 +198,16 @@ class PBFSolver:
             self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
 
     @ti.func
-    def apply_correction(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template(),
-                         serial: ti.template()):
-        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), then collisions;
-        in the `last` iteration also `finalize` (it needs the particle's own position only, so it
-        shares this loop instead of a parallel pass of its own: one thread-pool dispatch less).
+    def apply_delta_p_and_collide(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32,
+                                  scorr_n: ti.template(), serial: ti.template()):
+        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), collision
+        response (`Boundary.project`), x*_i += dp_i from pred row `src` into row 1 - src. In the
+        `last` iteration also `update_velocity_and_position` (it needs the particle's own position
+        only, so it shares this loop instead of a parallel pass of its own: one thread-pool dispatch
+        less).
 
-        The pair terms are recomputed from the same positions compute_lambda saw (cheaper, vectorised,
-        than storing and reloading them)."""
+        The pair terms are recomputed from the same positions calculate_lambda saw (cheaper,
+        vectorised, than storing and reloading them)."""
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
@@ -325,41 +226,28 @@ class PBFSolver:
             if self.ball.active[None]:
                 self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
             step = dp / rho0
-            p = self.project(i, pi + step, False, length(step))
+            p = self.boundary.project(i, pi + step, False, length(step))
             self.pred[1 - src, i] = p
             if last:
-                self.finalize(i, p, dt)
+                self.update_velocity_and_position(i, p, dt)
 
     @ti.func
-    def finalize(self, i, p, dt):
-        """Friction and restitution against tools at particle i's final position p, clamped into the
-        world box, then its velocity from positions; x <- p."""
-        clearance = self.k["clearance"][None]
-        band = clearance + 0.25 * self.k["spacing"][None]
-        mu, e = self.k["friction"][None], self.k["restitution"][None]
+    def update_velocity_and_position(self, i, p, dt):
+        """Friction and restitution against tools at particle i's final position p
+        (`Boundary.tool_friction`), then v_i = (x*_i - x_i) / dt and x_i = x*_i. (Algorithm 1 sets
+        x_i = x*_i after the vorticity and viscosity stage; here it is set before, so that stage's
+        cohesion term reads the new positions; its other terms read pred and v.)"""
         x = self.x[i]
-        far = self.tools_far(i, p)
-        for k in range(self.shapes.count[None]):
-            d, nrm, _ = self.tool_distance(k, p, far)
-            if d < band:
-                tool_disp = self.shapes.displacement(k, p)
-                rel = (p - x) - tool_disp
-                rel_n = dot(rel, nrm)
-                rel_t = rel - rel_n * nrm
-                if rel_n < 0:
-                    rel_n = -e * rel_n
-                p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
-        # friction moves p with the tool (down, too): keep it in the world box, as `project` does
-        p = ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
+        p = self.boundary.tool_friction(i, x, p)
         self.v[i] = (p - x) / dt
         self.x[i] = p
 
     @ti.func
-    def compute_vorticity(self, n: ti.i32, last: ti.i32, serial: ti.template()):
+    def compute_vorticity_and_xsph(self, n: ti.i32, last: ti.i32, serial: ti.template()):
         """omega_i = sum_j (v_j - v_i) x grad_{p_j} W_ij / rho0 (1/s), and the XSPH-smoothed velocity
-        v_i + c sum_j (v_j - v_i) W_ij / rho0 into v_new (the same pair terms and neighbour velocities:
-        `apply_viscosity` then needs no velocity of a neighbour). Pair terms at the positions of the
-        last density iteration (pred row `last`)."""
+        v_i + c sum_j (v_j - v_i) W_ij / rho0 into v_new (the same pair terms and neighbour
+        velocities: `apply_confinement_and_cohesion` then needs no velocity of a neighbour). Pair
+        terms at the positions of the last density iteration (pred row `last`)."""
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         c_visc = self.k["xsph"][None]
@@ -381,9 +269,9 @@ class PBFSolver:
             self.v_new[i] = vi + (c_visc / rho0) * dv  # 1/rho0 once, not per pair
 
     @ti.func
-    def viscosity_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
-        """Over i's neighbours: sum_j |omega_j| grad W_ij and the cohesion pull (zero unless
-        `with_cohesion`). Branch-free, so the loop vectorises."""
+    def confinement_and_cohesion_sums(self, i, last, h, h2, c6, cs, with_cohesion: ti.template()):
+        """Over i's neighbours: eta = sum_j |omega_j| grad W_ij (the confinement's location vector)
+        and the cohesion pull (zero unless `with_cohesion`). Branch-free, so the loop vectorises."""
         rho0, spacing = self.k["rest_density"][None], self.k["spacing"][None]
         pi, xi = self.pred[last, i], self.x[i]
         eta = vec3(0.0, 0.0, 0.0)
@@ -400,18 +288,21 @@ class PBFSolver:
         return eta, pull
 
     @ti.func
-    def apply_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template(), serial: ti.template()):
-        """Vorticity confinement and, when `cohesive`, cohesion added to v_new (which holds the XSPH
-        velocity, see compute_vorticity), then v <- v_new.
+    def apply_confinement_and_cohesion(self, n: ti.i32, last: ti.i32, dt: ti.f32, cohesive: ti.template(),
+                                       serial: ti.template()):
+        """Vorticity confinement dt eps (N x omega_i), N = eta / |eta| (Eqs. 15-16), and, when
+        `cohesive`, cohesion added to v_new (which holds the XSPH velocity, see
+        compute_vorticity_and_xsph), then v <- v_new.
 
-        Pair weights at the positions of the last density iteration (pred row `last`), as vorticity.
+        Pair weights at the positions of the last density iteration (pred row `last`), as in
+        compute_vorticity_and_xsph.
         """
         h, h2, c6, cs = self.kernel_constants()
         eps_vort = self.k["vorticity"][None]
         coh = self.k["cohesion"][None]
         ti.loop_config(serialize=serial)
         for i in range(n):
-            eta, pull = self.viscosity_sums(i, last, h, h2, c6, cs, cohesive)
+            eta, pull = self.confinement_and_cohesion_sums(i, last, h, h2, c6, cs, cohesive)
             vi = self.v_new[i] + (dt * coh / h) * pull
             eta_norm = length(eta)
             if eps_vort > 0 and eta_norm > 1e-12:
@@ -421,6 +312,35 @@ class PBFSolver:
         for i in range(n):
             self.v[i] = self.v_new[i]
 
+    # --- the kernels of a substep: one launch per group of stages (each launch has a fixed cost) --
+    @ti.kernel
+    def predict_and_find_neighbours(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32,
+                                    h: ti.f32, serial: ti.template()):
+        """The ball's own prediction, then stages 1 and 2. (`serial`, like every kernel of a
+        substep: all its loops on one thread, see `substep`.)"""
+        self.ball.predict(dt, vec3(gx, gy, gz))
+        self.apply_forces_and_predict(n, dt, gx, gy, gz, serial)
+        self.find_neighbours(n, h, serial)
+
+    @ti.kernel
+    def solver_iteration(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template(),
+                         serial: ti.template()):
+        """One density iteration from pred row `src` (stage 3; stage 4 with `last`). (`scorr_n`:
+        s_corr's exponent, compiled in: a config with another one compiles its own.)"""
+        self.calculate_lambda(n, src, serial)
+        self.apply_delta_p_and_collide(n, src, last, dt, scorr_n, serial)
+
+    @ti.kernel
+    def vorticity_and_xsph_viscosity(self, n: ti.i32, last: ti.i32, dt: ti.f32, particle_mass: ti.f32,
+                                     cohesive: ti.template(), serial: ti.template()):
+        """The ball's impulse from the fluid, then stage 5 at pred row `last`. (`cohesive`: compiled
+        with the cohesion term; a world without cohesion never compiles that variant, one neighbour
+        loop less to compile at its first step.)"""
+        self.ball.apply_fluid_impulse(n, particle_mass, dt)
+        self.compute_vorticity_and_xsph(n, last, serial)
+        self.apply_confinement_and_cohesion(n, last, dt, cohesive, serial)
+
+    # --- storage -------------------------------------------------------------------------------
     @ti.kernel
     def sort_particles(self, n: ti.i32):
         """Permute particle state into the cell order of the last neighbour build (a spatial sort:
@@ -441,36 +361,12 @@ class PBFSolver:
     def write_particles(self, start: ti.i32, pos: ti.types.ndarray(dtype=ti.f32, ndim=2),
                         vel: ti.types.ndarray(dtype=ti.f32, ndim=2)):
         """Particles start.. start+M take positions and velocities (M, 3) and ids equal to their slots
-        (one kernel: a first from_numpy per field costs ~50 ms of compiling in a new process)."""
+        (one kernel: in a new process, a first from_numpy per field would compile one of its own)."""
         for m in range(pos.shape[0]):
             i = start + m
             self.x[i] = vec3(pos[m, 0], pos[m, 1], pos[m, 2])
             self.v[i] = vec3(vel[m, 0], vel[m, 1], vel[m, 2])
             self.order[i] = i
-
-    # --- the kernels: one launch per group of stages (a launch costs ~40 us on a CPU) ----------
-    @ti.kernel
-    def begin_substep(self, n: ti.i32, dt: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, h: ti.f32,
-                      serial: ti.template()):
-        """(`serial`, like every kernel of a substep: all its loops on one thread, see `substep`.)"""
-        self.ball.predict(dt, vec3(gx, gy, gz))
-        self.predict(n, dt, gx, gy, gz, serial)
-        self.grid.build_lists(self.pred, n, h, serial)
-
-    @ti.kernel
-    def iterate(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32, scorr_n: ti.template(), serial: ti.template()):
-        """(`scorr_n`: s_corr's exponent, compiled in: a config with another one compiles its own.)"""
-        self.compute_lambda(n, src, serial)
-        self.apply_correction(n, src, last, dt, scorr_n, serial)
-
-    @ti.kernel
-    def end_substep(self, n: ti.i32, src: ti.i32, dt: ti.f32, particle_mass: ti.f32, cohesive: ti.template(),
-                    serial: ti.template()):
-        """(`cohesive`: compiled with the cohesion term; a world without cohesion never compiles
-        that variant, one neighbour loop less to compile at its first step.)"""
-        self.ball.apply_fluid_impulse(n, particle_mass, dt)
-        self.compute_vorticity(n, 1 - src, serial)
-        self.apply_viscosity(n, 1 - src, dt, cohesive, serial)
 
     def sort_storage(self, n: int) -> None:
         """Put the first n particles' state in the cell order of the last neighbour build
@@ -478,13 +374,26 @@ class PBFSolver:
         self._sort_particles(n)
 
     def substep(self, n: int, cfg: SimConfig) -> None:
-        """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set)."""
+        """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set).
+
+        Macklin and Mueller 2013, Algorithm 1, in three kernel launches:
+        `predict_and_find_neighbours` (apply forces and predict position, with collision response;
+        find neighbours), `solver_iteration` cfg.iterations times (calculate lambda; calculate
+        delta p with s_corr, collision response, update x*; in the last one also update velocity and
+        position), `vorticity_and_xsph_viscosity` (vorticity confinement and XSPH viscosity).
+        Where ours differs: solids are ghost fluid in the density (`fluidsim.boundary`); friction
+        against tools before the velocity update; x = x* before, not after, the vorticity and
+        viscosity stage; the floating ball's two-way coupling; an optional cohesion term with the
+        vorticity confinement. The predicted positions alternate between two buffers (pred rows 0
+        and 1) from one iteration to the next.
+        """
         dt = cfg.substep_dt
-        begin, iterate, end = self._substep_kernels
+        predict_and_find_neighbours, solver_iteration, vorticity_and_xsph_viscosity = self._substep_kernels
         serial = self.serial_short and n <= cfg.serial_max_particles
-        begin(n, dt, *cfg.gravity, cfg.kernel_radius, serial)
+        predict_and_find_neighbours(n, dt, *cfg.gravity, cfg.kernel_radius, serial)
         src = 0
         for it in range(cfg.iterations):
-            iterate(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n, serial)
+            solver_iteration(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n, serial)
             src = 1 - src
-        end(n, src, dt, cfg.particle_mass, cfg.cohesion > 0, serial)
+        # pair terms at the positions the last iteration's lambda saw (its input row, 1 - src)
+        vorticity_and_xsph_viscosity(n, 1 - src, dt, cfg.particle_mass, cfg.cohesion > 0, serial)

@@ -20,8 +20,8 @@ BIG = 1e6
 
 
 # Small vector helpers written out by component: Taichi's own `@`, `.transpose()` and `.norm()`
-# are Python-level functions that its frontend expands again at every inlined call site (~200 AST
-# nodes per 3x3 product), which made up half of what a new process compiles for the solver.
+# are Python-level functions that its frontend expands again at every inlined call site, into many
+# AST nodes per 3x3 product: a large share of what a new process would compile for the solver.
 @ti.func
 def rotate(m, v):
     """m @ v for a 3x3 matrix and a 3-vector."""

@@ -2,8 +2,9 @@
 
 Build-then-step: `clear()`, add tools, fluid and a ball, then call `step()` once per inner step
 (cfg.dt), setting tool poses before each step with `set_tool_pose`. Fields are allocated once per
-capacity set (SimConfig's max_* fields and domain) and shared by every World of that capacity in
-the process, so a new scene never recompiles kernels nor grows memory. World frame, y-up, metres.
+capacity set and shared by every World of that capacity in the process, so a new scene never
+recompiles kernels nor grows memory; one World at a time holds its scene in them (see `World`).
+World frame, y-up, metres.
 """
 from __future__ import annotations
 
@@ -35,7 +36,27 @@ def _solver_for(cfg: SimConfig):
 
 
 class World:
-    """A PBF fluid with kinematic tools and a floating ball. See the module docstring."""
+    """A PBF fluid with kinematic tools and a floating ball. See the module docstring.
+
+    Worlds of one capacity share their fields. The scene's state (particles, tools, ball) lives in
+    Taichi fields allocated once per capacity set: SimConfig's max_particles, max_neighbors,
+    max_tools, mesh_voxels, domain_lo, domain_hi, kernel radius and cells_per_kernel_radius. Every
+    World of that capacity in the process uses the same fields, and only one holds its scene in
+    them at a time: the one created, or that called clear(), last. Every other World of that
+    capacity then raises on each method that reads or changes its scene (the add_* methods,
+    set_tool_pose, step and every query):
+
+        RuntimeError: this World's fields now hold another World's scene (Worlds of one capacity
+        share them, and so do two envs in one process): call clear() and rebuild this one, give
+        the other World another SimConfig.max_particles, or run each env in its own process (e.g.
+        gymnasium's AsyncVectorEnv)
+
+    clear() takes the fields back, emptied: the scene must be built again. Worlds that differ in
+    any capacity field have fields of their own and run side by side. The fields are shared
+    because a World with fields of its own would compile every solver kernel again (Taichi
+    compiles a data-oriented object's kernels per instance) and Taichi does not free fields, so
+    each new World would cost a first step's compile time and grow memory.
+    """
 
     def __init__(self, cfg: SimConfig | None = None, **overrides) -> None:
         cfg = cfg or SimConfig()

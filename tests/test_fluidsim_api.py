@@ -36,20 +36,21 @@ def test_config_rejects_bad_values_by_name(bad):
         SimConfig(**bad)
 
 
-def test_config_unknown_field_lists_valid_ones():
-    with pytest.raises(ValueError, match="unknown SimConfig field.*'spacng'.*valid fields"):
-        SimConfig.from_dict({"spacng": 0.01})
-    with pytest.raises(ValueError, match="unknown SimConfig field"):
-        SimConfig().replace(iterationz=3)
+@pytest.mark.parametrize("build, name", [(lambda: SimConfig.from_dict({"spacng": 0.01}), "'spacng'"),
+                                         (lambda: SimConfig().replace(iterationz=3), "'iterationz'")],
+                         ids=["from_dict", "replace"])
+def test_config_unknown_field_lists_valid_ones(build, name):
+    with pytest.raises(ValueError, match=f"unknown SimConfig field.*{name}.*valid fields"):
+        build()
 
 
-def test_shapes_reject_non_positive_sizes():
-    with pytest.raises(ValueError, match="BoxContainer.inner_x"):
-        BoxContainer(0.0, 0.1, 0.2)
-    with pytest.raises(ValueError, match="Sphere.radius"):
-        Sphere(-0.1)
-    with pytest.raises(ValueError, match="height"):
-        BoxContainer(0.1, 0.1, 0.01, wall=0.02)
+@pytest.mark.parametrize("build, message", [(lambda: BoxContainer(0.0, 0.1, 0.2), "BoxContainer.inner_x"),
+                                            (lambda: Sphere(-0.1), "Sphere.radius"),
+                                            (lambda: BoxContainer(0.1, 0.1, 0.01, wall=0.02), "height")],
+                         ids=["zero_width", "negative_radius", "height_below_wall"])
+def test_shapes_reject_non_positive_sizes(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
 
 
 def test_non_watertight_mesh_is_refused_by_name():
@@ -59,32 +60,32 @@ def test_non_watertight_mesh_is_refused_by_name():
         MeshSDF(mesh, name="holey")
 
 
-def test_nan_pose_raises_and_world_stays_usable(world):
+@pytest.mark.parametrize("index, pose, error, message", [
+    (0, make_pose(position=(0.0, float("nan"), 0.0)), ValueError, "pose of tool 0.*NaN"),
+    (0, np.eye(3), ValueError, "4x4"),
+    (5, np.eye(4), IndexError, "no tool 5"),
+], ids=["nan", "not_4x4", "no_such_tool"])
+def test_bad_pose_raises_and_world_stays_usable(world, index, pose, error, message):
     world.clear()
     i = world.add_tool(BoxContainer(0.1, 0.1, 0.2), make_pose())
     world.add_fluid_block((-0.04, 0.03, -0.04), (0.04, 0.1, 0.04))
-    bad = make_pose(position=(0.0, float("nan"), 0.0))
-    with pytest.raises(ValueError, match="pose of tool 0.*NaN"):
-        world.set_tool_pose(i, bad)
-    with pytest.raises(ValueError, match="4x4"):
-        world.set_tool_pose(i, np.eye(3))
-    with pytest.raises(IndexError, match="no tool 5"):
-        world.set_tool_pose(5, np.eye(4))
+    with pytest.raises(error, match=message):
+        world.set_tool_pose(index, pose)
     world.step()
     assert np.all(np.isfinite(world.particle_positions()))
     assert np.allclose(world.tool_pose(i), np.eye(4))
 
 
-def test_bad_particles_are_refused(world):
+@pytest.mark.parametrize("make, message", [
+    (lambda cfg: np.zeros((4, 2)), "shape"),
+    (lambda cfg: np.full((2, 3), np.nan), "NaN"),
+    (lambda cfg: np.array([[0.0, -0.5, 0.0]]), "outside the world box"),
+    (lambda cfg: np.full((cfg.max_particles + 1, 3), 0.1), "max_particles"),
+], ids=["not_m_by_3", "nan", "outside_box", "over_capacity"])
+def test_bad_particles_are_refused(world, make, message):
     world.clear()
-    with pytest.raises(ValueError, match="shape"):
-        world.add_particles(np.zeros((4, 2)))
-    with pytest.raises(ValueError, match="NaN"):
-        world.add_particles(np.full((2, 3), np.nan))
-    with pytest.raises(ValueError, match="outside the world box"):
-        world.add_particles(np.array([[0.0, -0.5, 0.0]]))
-    with pytest.raises(ValueError, match="max_particles"):
-        world.add_particles(np.full((world.cfg.max_particles + 1, 3), 0.1))
+    with pytest.raises(ValueError, match=message):
+        world.add_particles(make(world.cfg))
     assert world.num_particles == 0
 
 
@@ -199,33 +200,77 @@ def test_many_resets_without_recompiling_or_growing_memory(world, rng):
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss < 20
 
 
-def test_worlds_of_one_capacity_share_fields_safely(world):
+_STALE_USES = {
+    "step": lambda w: w.step(),
+    "particle_positions": lambda w: w.particle_positions(),
+    "add_particles": lambda w: w.add_particles(np.zeros((1, 3))),
+    "add_fluid_block": lambda w: w.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1)),
+    "add_tool": lambda w: w.add_tool(Sphere(0.02), make_pose(position=(0.3, 0.3, 0.0))),
+    "add_ball": lambda w: w.add_ball(0.02, 0.5, (0.3, 0.3, 0.0)),
+    "tool_sdf": lambda w: w.tool_sdf(0, np.zeros((2, 3))),
+    "has_ball": lambda w: w.has_ball,
+    "ball_position": lambda w: w.ball_position(),
+    "ball_velocity": lambda w: w.ball_velocity(),
+    "tool_pose": lambda w: w.tool_pose(0),
+    "particles_inside": lambda w: w.particles_inside(0),
+    "set_tool_pose": lambda w: w.set_tool_pose(0, make_pose()),
+}
+
+
+@pytest.mark.parametrize("use", list(_STALE_USES))
+def test_a_stale_world_raises_instead_of_showing_another_scene(world, use):
     """A second World of the same capacity takes the fields over; the first one then raises
-    instead of silently showing the other scene, and works again after clear()."""
+    (the error World's docstring quotes) instead of silently reading or changing the other scene."""
     world.clear()
     world.add_tool(BoxContainer(0.1, 0.1, 0.2), make_pose())
     world.add_ball(0.02, 0.5, (0.0, 0.3, 0.0))
     other = World()
     other.add_fluid_block((-0.02, 0.05, -0.02), (0.02, 0.09, 0.02))
-    stale_queries = [world.step, world.particle_positions, lambda: world.add_particles(np.zeros((1, 3))),
-                     lambda: world.tool_sdf(0, np.zeros((2, 3))), lambda: world.has_ball, world.ball_position,
-                     world.ball_velocity, lambda: world.tool_pose(0), lambda: world.particles_inside(0),
-                     lambda: world.set_tool_pose(0, make_pose()), lambda: world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1))]
-    for query in stale_queries:
-        with pytest.raises(RuntimeError, match="another World.*own process"):
-            query()
+    try:
+        with pytest.raises(RuntimeError, match="this World's fields now hold another World's scene.*own process"):
+            _STALE_USES[use](world)
+        assert other.num_particles == len(other.particle_positions()) > 0   # the other scene is untouched
+    finally:
+        world.clear()   # the shared fixture World owns the fields again
+
+
+def test_world_docstring_quotes_the_stale_world_error(world):
+    """World's class docstring quotes the stale-World error word for word (whitespace aside)."""
+    world.clear()
+    World()   # takes the fields over
+    try:
+        with pytest.raises(RuntimeError) as info:
+            world.step()
+    finally:
+        world.clear()
+    assert " ".join(str(info.value).split()) in " ".join(World.__doc__.split())
+
+
+def test_a_stale_world_works_again_after_clear(world):
+    """clear() takes the fields back: the World steps and queries its own (empty) scene again."""
+    world.clear()
+    other = World()
+    other.add_fluid_block((-0.02, 0.05, -0.02), (0.02, 0.09, 0.02))
     world.clear()
     world.step()
+    assert world.num_particles == 0 and len(world.particle_positions()) == 0
+    with pytest.raises(RuntimeError, match="another World's scene"):
+        other.step()
+
+
+@pytest.mark.parametrize("bad", [0, 0.0, -0.01, float("nan"), float("inf"), True, "0.01"])
+def test_fluid_block_refuses_a_bad_spacing(world, bad):
+    """A zero, negative or non-finite spacing (or one that is not a number) is refused by name."""
+    world.clear()
+    with pytest.raises(ValueError, match="spacing must be a positive finite number"):
+        world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=bad)
     assert world.num_particles == 0
 
 
-def test_fluid_block_spacing_and_size_are_checked_before_building(world):
-    """A zero, negative or non-finite spacing is refused, and a lattice larger than the capacity
-    left is refused before it is built (a spacing of 1e-5 m over 0.1 m would be 1e12 points)."""
+def test_fluid_block_size_is_checked_before_building(world):
+    """A lattice larger than the capacity left is refused before it is built (a spacing of 1e-5 m
+    over 0.1 m would be 1e12 points); a lattice that fits is built whole."""
     world.clear()
-    for bad in (0, 0.0, -0.01, float("nan"), float("inf"), True, "0.01"):
-        with pytest.raises(ValueError, match="spacing must be a positive finite number"):
-            world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=bad)
     with pytest.raises(ValueError, match=r"1e\+12 particles, more than the \d+ left of SimConfig.max_particles"):
         world.add_fluid_block((0, 0.1, 0), (0.1, 0.2, 0.1), spacing=1e-5)
     assert world.num_particles == 0
@@ -262,18 +307,29 @@ def test_kernel_errors_name_the_file_line_and_source(world):
         assert "undefined_name" in str(info.value)
 
 
-def test_cpu_thread_count_from_env_or_core_count(monkeypatch):
-    """FLUIDSIM_CPU_THREADS sets Taichi's CPU pool; without it, 3 per core on small machines."""
-    import os
-
+def test_cpu_thread_count_from_env(monkeypatch):
+    """FLUIDSIM_CPU_THREADS sets Taichi's CPU pool."""
     from fluidsim.backend import cpu_threads
 
     monkeypatch.setenv("FLUIDSIM_CPU_THREADS", "3")
     assert cpu_threads() == 3
-    for bad in ("0", "-2", "two"):
-        monkeypatch.setenv("FLUIDSIM_CPU_THREADS", bad)
-        with pytest.raises(ValueError, match=f"FLUIDSIM_CPU_THREADS must be a positive integer, got '{bad}'"):
-            cpu_threads()
-    monkeypatch.delenv("FLUIDSIM_CPU_THREADS")
+
+
+def test_cpu_thread_count_from_core_count(monkeypatch):
+    """Without FLUIDSIM_CPU_THREADS, 3 threads per core on machines of up to 4 cores, else one each."""
+    import os
+
+    from fluidsim.backend import cpu_threads
+
+    monkeypatch.delenv("FLUIDSIM_CPU_THREADS", raising=False)
     cores = os.cpu_count() or 1
     assert cpu_threads() == (3 * cores if cores <= 4 else cores)
+
+
+@pytest.mark.parametrize("bad", ["0", "-2", "two"])
+def test_cpu_thread_count_refuses_a_bad_env_value(monkeypatch, bad):
+    from fluidsim.backend import cpu_threads
+
+    monkeypatch.setenv("FLUIDSIM_CPU_THREADS", bad)
+    with pytest.raises(ValueError, match=f"FLUIDSIM_CPU_THREADS must be a positive integer, got '{bad}'"):
+        cpu_threads()

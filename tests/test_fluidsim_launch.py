@@ -56,19 +56,23 @@ def test_short_path_matches_taichis_call(kernels):
     assert out_fast[49] == pytest.approx(24.5) and out_fast[50] == 0
 
 
-def test_kernels_with_print_or_return_value_use_taichis_call(kernels):
-    """A kernel with a return value is refused at construction, one with a print after its first
-    launch (Taichi knows of the print once it has compiled the kernel); both keep working through
-    Taichi's call, the return value included."""
+def test_kernel_with_return_value_uses_taichis_call(kernels):
+    """A kernel with a return value is refused at construction and keeps working through Taichi's
+    call, its return value included."""
     with_return = FastKernel(kernels.summed)
     assert not with_return.fast
+    assert with_return(10) == pytest.approx(45.0)
+
+
+def test_kernel_with_print_uses_taichis_call(kernels):
+    """A kernel with a print is refused after its first launch (Taichi knows of the print once it
+    has compiled the kernel) and keeps working through Taichi's call."""
     with_print = FastKernel(kernels.scale_and_print)
     out = np.zeros(8, np.float32)
     for _ in range(2):
         with_print(out, 8)
     assert not with_print.fast
     assert np.array_equal(out, 2.0 * np.arange(8, dtype=np.float32))
-    assert kernels.summed(10) == pytest.approx(45.0)
 
 
 def test_another_taichi_release_falls_back_with_one_warning(kernels, monkeypatch):

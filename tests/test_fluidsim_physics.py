@@ -205,7 +205,8 @@ def test_serial_substeps_match_parallel_ones(world):
 
 def _launchers(world):
     s = world.solver
-    return [s._begin_substep, s._iterate, s._end_substep, s._sort_particles, s.shapes._upload_poses_fast]
+    return [s._predict_and_find_neighbours, s._solver_iteration, s._vorticity_and_xsph_viscosity, s._sort_particles,
+            s.shapes._upload_poses_fast]
 
 
 def test_fast_launch_path_is_exact(world):
@@ -227,33 +228,42 @@ def test_fast_launch_path_is_exact(world):
         assert np.array_equal(u, v)
 
 
-def test_fast_launch_checks_its_arguments(world):
+_BAD_LAUNCHES = {
+    # case: (a launch with bad arguments, given the world; the error; its message)
+    "float_for_int": (lambda w: w.solver._solver_iteration(w.num_particles, 0.5, 0, 0.005, w.cfg.scorr_n, True),
+                      TypeError, "solver_iteration: argument 1 must be an integer"),
+    "str_for_float": (lambda w: w.solver._solver_iteration(w.num_particles, 0, 0, "0.005", w.cfg.scorr_n, True),
+                      TypeError, "solver_iteration: argument 3 must be a number"),
+    "too_few_arguments": (lambda w: w.solver._solver_iteration(w.num_particles, 0, 0, 0.005),
+                          TypeError, "solver_iteration: takes 6 arguments, got 4"),
+    "float64_array": (lambda w: w.solver.shapes._upload_poses_fast(np.zeros((2, w.cfg.max_tools, 4, 4))),
+                      TypeError, "_upload_poses: argument 0 must be float32"),
+    "wrong_ndim": (lambda w: w.solver.shapes._upload_poses_fast(np.zeros((2, 4, 4), np.float32)),
+                   ValueError, "must have 4 dimensions"),
+    "strided_array": (lambda w: w.solver.shapes._upload_poses_fast(
+        np.zeros((2, w.cfg.max_tools, 4, 8), np.float32)[..., ::2]), TypeError, "C-contiguous"),
+}
+
+
+@pytest.mark.parametrize("case", list(_BAD_LAUNCHES))
+def test_fast_launch_checks_its_arguments(world, case):
     """The short path checks what Taichi's call would: a wrong type or array layout raises a named
     error instead of reaching the kernel."""
     if not fast_launch_enabled():
         pytest.skip("FLUIDSIM_FAST_LAUNCH=0")
     _scripted_run(world, steps=1)  # every launcher has its compiled kernel
-    s = world.solver
-    with pytest.raises(TypeError, match="iterate: argument 1 must be an integer"):
-        s._iterate(world.num_particles, 0.5, 0, 0.005, world.cfg.scorr_n, True)
-    with pytest.raises(TypeError, match="iterate: argument 3 must be a number"):
-        s._iterate(world.num_particles, 0, 0, "0.005", world.cfg.scorr_n, True)
-    with pytest.raises(TypeError, match="iterate: takes 6 arguments, got 4"):
-        s._iterate(world.num_particles, 0, 0, 0.005)
-    poses = np.zeros((2, s.shapes.max_tools, 4, 4))
-    with pytest.raises(TypeError, match="_upload_poses: argument 0 must be float32"):
-        s.shapes._upload_poses_fast(poses)
-    with pytest.raises(ValueError, match="must have 4 dimensions"):
-        s.shapes._upload_poses_fast(np.zeros((2, 4, 4), np.float32))
-    with pytest.raises(TypeError, match="C-contiguous"):
-        s.shapes._upload_poses_fast(np.zeros((2, s.shapes.max_tools, 4, 8), np.float32)[..., ::2])
+    launch, error, message = _BAD_LAUNCHES[case]
+    with pytest.raises(error, match=message):
+        launch(world)
 
 
 def test_skipping_far_tools_is_exact(world):
     """The solver skips the tool SDFs of particles provably out of their reach (1-Lipschitz
-    distance bounds: from the predicted position for every stage, and from compute_lambda's
+    distance bounds: from the predicted position for every stage, and from calculate_lambda's
     distances for the correction's collisions); that changes no bit of the result (a moving,
     tilting cup of ~1300 particles)."""
+    boundary = world.solver.boundary
+
     def run():
         world.clear()
         cup = BoxContainer(0.2, 0.2, 0.3, 0.02)
@@ -264,19 +274,19 @@ def test_skipping_far_tools_is_exact(world):
             pose = apply_delta(pose, cup.pivot_local, [0.004, 0.002, 0.0, 0.0, 0.0, 0.01])
             world.set_tool_pose(i, pose)
             world.step()
-        far = world.solver.sdf_slack.to_numpy()[:world.num_particles] > 0
-        gap = world.solver.tool_gap.to_numpy()[:world.num_particles]
+        far = boundary.sdf_slack.to_numpy()[:world.num_particles] > 0
+        gap = boundary.tool_gap.to_numpy()[:world.num_particles]
         near_but_clear = (gap > 2 * world.solver.k["clearance"][None]) & (gap < 1e3)
         return world.particle_positions().copy(), world.particle_velocities().copy(), far, near_but_clear
 
     x_fast, v_fast, far, near_but_clear = run()
     assert far.mean() > 0.2              # the skip did happen for a good share of the particles
     assert near_but_clear.mean() > 0.1   # and the correction's skip for many of the others
-    world.solver.skip_far_tools[None] = 0
+    boundary.skip_far_tools[None] = 0
     try:
         x_full, v_full, _, _ = run()
     finally:
-        world.solver.skip_far_tools[None] = 1
+        boundary.skip_far_tools[None] = 1
     assert np.array_equal(x_fast, x_full) and np.array_equal(v_fast, v_full)
 
 

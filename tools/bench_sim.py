@@ -89,9 +89,10 @@ print("PROFILE" + json.dumps(buf.getvalue()))
 
 # Offloaded tasks (kernel name -> task index -> stage) of the solver's kernels; the rest: "other".
 _STAGES = {
-    "begin_substep": {1: "predict+collide", 3: "neighbours"},
-    "iterate": {1: "lambda", 3: "correction+collide"},  # finalize runs in the last correction's loop
-    "end_substep": {1: "vorticity", 3: "viscosity", 4: "viscosity"},
+    "predict_and_find_neighbours": {1: "predict+collide", 3: "neighbours"},
+    # the velocity and position update runs in the last iteration's correction loop
+    "solver_iteration": {1: "lambda", 3: "correction+collide"},
+    "vorticity_and_xsph_viscosity": {1: "vorticity+xsph", 3: "confinement", 4: "confinement"},
 }
 _LINE = re.compile(r"\[\s*[\d.]+%\s+([\d.]+) s\s+\d+x.*\]\s+(\w+?)_c\d+_\d+_kernel_(\d+)_")
 
@@ -109,7 +110,7 @@ def stage_profile() -> dict:
         if not m:
             continue
         seconds, kernel, task = float(m.group(1)), m.group(2), int(m.group(3))
-        stage = _STAGES.get(kernel, {}).get(task, "neighbours" if kernel == "begin_substep" else "other")
+        stage = _STAGES.get(kernel, {}).get(task, "neighbours" if kernel == "predict_and_find_neighbours" else "other")
         totals[stage] = totals.get(stage, 0.0) + seconds
     total = sum(totals.values()) or 1.0
     return {k: round(v / total, 3) for k, v in sorted(totals.items(), key=lambda kv: -kv[1])}

@@ -1,0 +1,180 @@
+"""How fluid particles see solids (the tools, the floating ball, the floor and the world box's walls).
+
+Two models, both per particle and in Taichi, for the stages of `fluidsim.pbf`:
+
+- **Ghost-fluid density** (`density`): a solid contributes to a nearby particle's density as a
+  half-space of ghost fluid at rest spacing behind its surface would (`ghost_density`), so the
+  density constraint pushes particles off walls smoothly and a particle at a wall is not taken for
+  one at the free surface. The ball's share is kept apart: the ball takes its reaction.
+- **Collision projection** (`project`, `tool_friction`): predicted positions are pushed out of every
+  tool and the ball to the clearance (SimConfig.collision_distance) and kept inside the world box;
+  at a substep's end, friction and restitution act on the motion relative to each tool.
+
+Both evaluate every tool's SDF at every particle, which dominates their cost; `tools_far` skips the
+analytic tools where a 1-Lipschitz distance bound proves them out of reach (mesh tools are always
+evaluated). Distances in metres, world frame.
+
+Tool-against-tool tests for motion validity (host side, numpy) are `fluidsim.collision`.
+"""
+
+import taichi as ti
+
+from .ball import FloatingBall
+from .sdf import BIG, ShapeTable, dot, length, vec3
+from .shapes import KIND_MESH
+
+
+@ti.data_oriented
+class Boundary:
+    """The solids as the fluid's particles see them. `k` is the solver's dict of runtime constants
+    (0-d f32 fields: h, spacing, poly6, boundary_scale, clearance, friction, restitution), shared
+    with it; n_max is the particle capacity (the fields' size, never compiled into a kernel)."""
+
+    def __init__(self, n_max: int, shapes: ShapeTable, ball: FloatingBall, k: dict, domain_lo, domain_hi) -> None:
+        self.shapes = shapes
+        self.ball = ball
+        self.k = k
+        self.lo = ti.Vector(list(domain_lo))
+        self.hi = ti.Vector(list(domain_hi))
+        # Skipping far tools: at prediction, each particle's distance to the analytic tools less the
+        # reach of every tool term (`sdf_slack`, m) at `sdf_anchor`. SDFs are 1-Lipschitz, so while
+        # a particle stays within that slack of its anchor (tools do not move within a substep) every
+        # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
+        self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
+        self.sdf_slack = ti.field(ti.f32, shape=n_max)
+        # Distance (m) to the nearest analytic tool where `density` last evaluated them (-BIG where it
+        # skipped them as far: no bound): lets the correction's collisions skip tools it cannot reach.
+        self.tool_gap = ti.field(ti.f32, shape=n_max)
+        self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
+
+    # --- solids as ghost fluid ------------------------------------------------------------------
+    @ti.func
+    def ghost_density(self, dist):
+        """Density (and its derivative along the outward normal) that a half-space of ghost fluid
+        behind a solid surface at distance `dist` gives: lattice planes at (k + 1/2) spacing behind
+        the surface, each plane integrated analytically: P(z) = pi c6 (h^2 - z^2)^4 / (4 s^2)."""
+        h = self.k["h"][None]
+        s = self.k["spacing"][None]
+        c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
+        rho, drho = 0.0, 0.0
+        for k in range(3):  # a runtime loop: one copy of the code at each of the callers
+            z = ti.max(dist, 0.0) + (k + 0.5) * s
+            if z < h:
+                a = h * h - z * z
+                rho += 0.25 * c * a * a * a * a
+                drho += -2.0 * c * z * a * a * a
+        return rho, drho
+
+    @ti.func
+    def density(self, i, p):
+        """Ghost density (1/m^3) at particle i's position p from every tool, the ball, the floor and
+        the box walls, with its gradient (all solids, and the ball's share kept apart for the two-way
+        coupling). Records the nearest analytic tool's distance in `tool_gap`."""
+        h = self.k["h"][None]
+        rho = 0.0
+        grad = vec3(0.0, 0.0, 0.0)
+        grad_ball = vec3(0.0, 0.0, 0.0)
+        far = self.tools_far(i, p)
+        gap = -BIG if far else BIG   # far: the tools' distances were not evaluated (no bound from them)
+        for k in range(self.shapes.count[None]):
+            d, nrm, mesh = self.tool_distance(k, p, far)
+            if not mesh:
+                gap = ti.min(gap, d)
+            if d < h:
+                r, dr = self.ghost_density(d)
+                rho += r
+                grad += dr * nrm
+        self.tool_gap[i] = gap
+        if self.ball.active[None]:
+            off = p - self.ball.center[None]
+            dist = length(off)
+            d = dist - self.ball.radius[None]
+            if d < h and dist > 1e-9:
+                r, dr = self.ghost_density(d)
+                f, df = self.ball.curvature_factor(d)
+                rho += f * r
+                grad_ball = (f * dr + df * r) * off / dist
+                grad += grad_ball
+        lo, hi = self.lo, self.hi
+        if ti.min((p - lo).min(), (hi - p).min()) < h:  # most particles are far from every wall
+            for wall in range(6):  # the floor and the world box's walls (runtime loop: compact code)
+                a = wall // 2
+                lower = wall % 2 == 0
+                d = p[a] - lo[a] if lower else hi[a] - p[a]
+                if d < h:
+                    r, dr = self.ghost_density(d)
+                    rho += r
+                    grad[a] += dr if lower else -dr
+        return rho, grad, grad_ball
+
+    # --- collisions ------------------------------------------------------------------------------
+    @ti.func
+    def tool_distance(self, k, p, far):
+        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; an
+        analytic tool is not evaluated when `far` (tools_far) proves it out of reach: BIG then."""
+        mesh = self.shapes.kind[k] == KIND_MESH
+        d, nrm = BIG, vec3(0.0, 1.0, 0.0)
+        if mesh or not far:
+            d, nrm = self.shapes.sdf_normal(k, p)
+        return d, nrm, mesh
+
+    @ti.func
+    def tools_far(self, i, p):
+        """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
+        slack = self.sdf_slack[i]
+        d = p - self.sdf_anchor[i]
+        return slack > 0 and dot(d, d) < slack * slack
+
+    @ti.func
+    def project(self, i, p, record: ti.template(), moved=BIG):
+        """Push predicted position p of particle i out of every tool and the ball, into the box.
+        With `record` (at prediction) also set the particle's far-tool slack and anchor. `moved` (m):
+        how far p is from where `density` last evaluated the analytic tools (`tool_gap`); SDFs are
+        1-Lipschitz, so if that gap less the move still exceeds the clearance (with 1 um for
+        rounding) no analytic tool can push p and none is evaluated."""
+        clearance = self.k["clearance"][None]
+        far = False
+        if ti.static(not record):
+            far = self.tools_far(i, p) or (self.skip_far_tools[None] == 1
+                                           and self.tool_gap[i] - moved > clearance + 1e-6)
+        slack = BIG
+        pushed = False
+        for k in range(self.shapes.count[None]):
+            d, nrm, mesh = self.tool_distance(k, p, far)
+            if not mesh:
+                slack = ti.min(slack, d)
+            if d < clearance:
+                p += (clearance - d) * nrm
+                pushed = True
+        if ti.static(record):
+            self.sdf_anchor[i] = p
+            # the farthest reach of a tool term: the ghost density (h) or the friction band
+            reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
+            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack - reach)
+        dp = self.ball.contact(p, clearance)
+        p += dp
+        if self.ball.active[None]:
+            self.ball.push[i] += dp
+        return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
+
+    @ti.func
+    def tool_friction(self, i, x, p):
+        """Particle i's final position p after friction and restitution against every tool within
+        the friction band (clearance + spacing/4) of it, acting on its motion p - x over the substep
+        relative to the tool's own displacement; clamped into the world box, as `project` does
+        (friction moves p with the tool, down too)."""
+        clearance = self.k["clearance"][None]
+        band = clearance + 0.25 * self.k["spacing"][None]
+        mu, e = self.k["friction"][None], self.k["restitution"][None]
+        far = self.tools_far(i, p)
+        for k in range(self.shapes.count[None]):
+            d, nrm, _ = self.tool_distance(k, p, far)
+            if d < band:
+                tool_disp = self.shapes.displacement(k, p)
+                rel = (p - x) - tool_disp
+                rel_n = dot(rel, nrm)
+                rel_t = rel - rel_n * nrm
+                if rel_n < 0:
+                    rel_n = -e * rel_n
+                p = x + tool_disp + rel_n * nrm + (1.0 - mu) * rel_t
+        return ti.max(ti.min(p, self.hi - clearance), self.lo + clearance)
