@@ -7,12 +7,13 @@ follow the spacing and kernel radius instead of being typed in.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass, field, fields
 
 import numpy as np
+
+from .configtools import build
 
 
 @dataclass(frozen=True)
@@ -118,22 +119,15 @@ class SimConfig:
             raise ValueError(f"SimConfig domain {tuple(lo)}..{tuple(hi)} is smaller than 4 kernel radii")
 
     @classmethod
-    def from_dict(cls, values: dict) -> "SimConfig":
-        """Build from a mapping (YAML); an unknown key raises and lists the valid ones."""
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - valid)
-        if unknown:
-            raise ValueError(f"unknown SimConfig field(s) {unknown}; valid fields: {sorted(valid)}")
-        converted = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-        return cls(**converted)
+    def from_dict(cls, values: dict, where: str = "SimConfig.") -> "SimConfig":
+        """Build from a mapping (YAML) by the project's configuration mechanism
+        (fluidsim.configtools.build): an unknown key raises and lists the valid ones, values are
+        checked against the field types (lists become tuples); `where` prefixes the keys in errors."""
+        return build(cls, values, where)
 
     def replace(self, **changes) -> "SimConfig":
-        """A copy with some fields changed (same validation as the constructor)."""
-        valid = {f.name for f in fields(self)}
-        unknown = sorted(set(changes) - valid)
-        if unknown:
-            raise ValueError(f"unknown SimConfig field(s) {unknown}; valid fields: {sorted(valid)}")
-        return dataclasses.replace(self, **changes)
+        """A copy with some fields changed (the same checks as from_dict and the constructor)."""
+        return build(type(self), {**{f.name: getattr(self, f.name) for f in fields(self)}, **changes}, "SimConfig.")
 
     # --- derived quantities -------------------------------------------------------------------
     @property

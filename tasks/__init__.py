@@ -11,7 +11,8 @@ import importlib
 
 import gymnasium
 
-from fluidsim.configtools import merge
+from fluidsim.config import SimConfig
+from fluidsim.configtools import ConfigError, expand_dotted, merge
 
 from .config import load_yaml_config
 
@@ -32,7 +33,15 @@ def task_config(name: str, **overrides) -> dict:
     if name not in TASKS:
         raise KeyError(f"unknown task {name!r}; valid tasks: {task_names()} "
                        f"(Gymnasium ids: {[gym_id(n) for n in task_names()]})")
-    return merge(load_yaml_config(TASKS[name]), overrides, strict=True, where=name)
+    changes = expand_dotted(overrides)
+    sim = changes.pop("sim", {})
+    cfg = merge(load_yaml_config(TASKS[name]), changes, strict=True, where=name)
+    if not isinstance(sim, dict):
+        raise ConfigError(f"config key '{name}.sim' is a section of SimConfig fields, got {sim!r}")
+    # the `sim` section takes any SimConfig field, typed and checked by SimConfig itself
+    cfg["sim"] = merge(cfg["sim"], sim, strict=False)
+    SimConfig.from_dict(cfg["sim"], where=f"{name}.sim.")
+    return cfg
 
 
 def make(name: str, render_mode: str | None = None, **overrides):

@@ -59,7 +59,7 @@ class ToolEnv(gym.Env):
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
         self.pivot_lo = np.asarray(config["pivot_bounds"]["lo"], float)
         self.pivot_hi = np.asarray(config["pivot_bounds"]["hi"], float)
-        self.world = World(SimConfig.from_dict(dict(config["sim"])))
+        self.world = World(SimConfig.from_dict(dict(config["sim"]), where=f"{config['task']}.sim."))
         self.tool = 0                 # world index of the controlled tool; the task sets it
         self.steps = 0
         self._last_info: dict = {}

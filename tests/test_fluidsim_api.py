@@ -36,11 +36,11 @@ def test_config_rejects_bad_values_by_name(bad):
         SimConfig(**bad)
 
 
-@pytest.mark.parametrize("build, name", [(lambda: SimConfig.from_dict({"spacng": 0.01}), "'spacng'"),
-                                         (lambda: SimConfig().replace(iterationz=3), "'iterationz'")],
+@pytest.mark.parametrize("build, name", [(lambda: SimConfig.from_dict({"spacng": 0.01}), "spacng"),
+                                         (lambda: SimConfig().replace(iterationz=3), "iterationz")],
                          ids=["from_dict", "replace"])
 def test_config_unknown_field_lists_valid_ones(build, name):
-    with pytest.raises(ValueError, match=f"unknown SimConfig field.*{name}.*valid fields"):
+    with pytest.raises(ValueError, match=f"unknown config key 'SimConfig.{name}'; valid keys here: arch, spacing"):
         build()
 
 

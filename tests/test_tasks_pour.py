@@ -46,10 +46,18 @@ def test_an_unknown_task_lists_the_valid_ones():
     ({"scene.gap": ["a", "b"]}, "'PourWater-3D.scene.gap' must be a list"),
     ({"scene.gap": {"lo": 0.1}}, "'PourWater-3D.scene.gap' must be a list"),
     ({"horizon": "long"}, "'PourWater-3D.horizon' must be a number"),
+    ({"sim.spacng": 0.02}, "unknown config key 'PourWater-3D.sim.spacng'; valid keys here: arch, spacing"),
+    ({"sim.substeps": 2.5}, "config key 'PourWater-3D.sim.substeps' must be int"),
+    ({"sim": 3}, "'PourWater-3D.sim' is a section of SimConfig fields"),
 ])
 def test_a_bad_task_override_says_which_key(overrides, message):
     with pytest.raises(ValueError, match=message):
         tasks.task_config("PourWater-3D", **overrides)
+
+
+def test_the_sim_section_takes_any_simconfig_field():
+    cfg = tasks.task_config("PourWater-3D", **{"sim.iterations": 6})
+    assert cfg["sim"]["iterations"] == 6 and cfg["sim"]["max_particles"] == 5000
 
 
 def test_task_overrides_merge_over_the_inherited_config():
