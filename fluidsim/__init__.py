@@ -11,7 +11,7 @@ from .pointcloud import (CloudSpec, EmptyToolError, PointCloud, build_cloud, far
 from .render import (BACKGROUND_DEPTH, ID_BACKGROUND, ID_BALL, ID_FLOOR, ID_FLUID, ID_TOOL0, Frame, Renderer,
                      object_name, renderer_for, tool_id)
 from .shapes import Box, BoxContainer, MeshSDF, Shape, Sphere
-from .transforms import apply_delta, make_pose, matrix_to_rotvec, rotvec_to_matrix
+from .transforms import apply_delta, delta_motion, make_pose, matrix_to_rotvec, rotvec_to_matrix
 from .world import World
 
 __all__ = [
@@ -20,5 +20,5 @@ __all__ = [
     "ID_BACKGROUND", "ID_FLOOR", "ID_FLUID", "ID_BALL", "ID_TOOL0", "BACKGROUND_DEPTH",
     "CloudSpec", "PointCloud", "EmptyToolError", "build_cloud", "observe", "tool_flow",
     "subsample_indices", "farthest_point_indices",
-    "apply_delta", "make_pose", "rotvec_to_matrix", "matrix_to_rotvec",
+    "apply_delta", "delta_motion", "make_pose", "rotvec_to_matrix", "matrix_to_rotvec",
 ]

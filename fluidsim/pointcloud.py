@@ -1,4 +1,5 @@
-"""Segmented point clouds from a rendered `Frame`, their variants, subsampling and tool flow.
+"""Segmented point clouds from a rendered `Frame`, their variants, subsampling and tool flow
+(the flow of the tool's points under an action, by fluidsim.transforms.delta_motion).
 
 A cloud is world-frame xyz (metres, float32) plus a class index per point. The caller names its
 classes as object ids of the id image (`fluidsim.render`): `CloudSpec(objects=(tool_id(0),
@@ -16,12 +17,10 @@ sampling); fewer are kept as they are, never padded.
 from dataclasses import dataclass
 
 import numpy as np
-import taichi as ti
 
-from .backend import initialized_arch
 from .render import ID_FLUID, ID_TOOL0, Frame, object_name
 from .shapes import KIND_MESH, Shape
-from .transforms import rotvec_to_matrix
+from .transforms import delta_motion
 
 TOOL_CLASS = 0
 TOOL_MODES = ("observed", "keypoints", "full")
@@ -217,53 +216,41 @@ def subsample_indices(points, max_points: int, rng: np.random.Generator, method:
 def farthest_point_indices(points, k: int, start: int = 0) -> np.ndarray:
     """Greedy farthest point sampling: k distinct indices of (N, 3) points in pick order, from `start`.
 
-    Squared distances in float32 from coordinate differences; ties go to the lowest index not yet
-    chosen, so duplicate points never make an index repeat. On the
-    Taichi CPU backend a serial kernel does it (~10x numpy); otherwise numpy does.
+    Each pick is the point farthest from those chosen so far. Squared distances in float32 from
+    coordinate differences, summed x, y, z in that order; ties go to the lowest index not yet
+    chosen, so duplicate points never make an index repeat. This is the one definition of the
+    sampling rule: tfn.native's C kernel computes the same indices (the learner's fast path) and
+    tfn.pointops falls back to this function where that kernel is not built.
     """
-    p = np.ascontiguousarray(points, dtype=np.float32)
+    p = np.asarray(points, dtype=np.float32)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"farthest point sampling needs (N, 3) points, got shape {p.shape}")
     n = len(p)
     if not 0 < k <= n:
         raise ValueError(f"farthest point sampling needs 0 < k <= N, got k={k}, N={n}")
     if not 0 <= start < n:
         raise ValueError(f"farthest point sampling start {start} is not an index of {n} points")
-    chosen = np.empty(k, np.int32)
-    if initialized_arch() == "cpu":
-        _fps_serial(p, n, k, start, np.empty(n, np.float32), chosen)
-        return chosen.astype(np.int64)
+    # one contiguous array per coordinate and preallocated buffers: each pick is a few in-place
+    # passes over N floats
+    x, y, z = (np.ascontiguousarray(p[:, i]) for i in range(3))
     dist = np.full(n, np.inf, np.float32)
-    cur = start
+    d, t = np.empty(n, np.float32), np.empty(n, np.float32)
+    chosen = np.empty(k, np.int64)
+    cur = int(start)
     for j in range(k):
         chosen[j] = cur
         dist[cur] = -1.0  # never picked again, even among duplicate points
-        d = p - p[cur]
-        np.minimum(dist, np.einsum("ij,ij->i", d, d), out=dist)
-        cur = int(np.argmax(dist))
-    return chosen.astype(np.int64)
-
-
-@ti.kernel
-def _fps_serial(points: ti.types.ndarray(dtype=ti.f32, ndim=2), n: ti.i32, k: ti.i32, start: ti.i32,
-                dist: ti.types.ndarray(dtype=ti.f32, ndim=1), chosen: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-    """One thread: each pick updates every point's distance to the chosen set and takes the farthest."""
-    ti.loop_config(serialize=True)
-    for _ in range(1):
-        for i in range(n):
-            dist[i] = 3.0e38
-        cur = start
-        for j in range(k):
-            chosen[j] = cur
-            dist[cur] = -1.0  # never picked again, even among duplicate points
-            best, best_i = -1.0, 0
-            for i in range(n):
-                dx = points[i, 0] - points[cur, 0]
-                dy = points[i, 1] - points[cur, 1]
-                dz = points[i, 2] - points[cur, 2]
-                d = ti.min(dist[i], dx * dx + dy * dy + dz * dz)
-                dist[i] = d
-                if d > best:
-                    best, best_i = d, i
-            cur = best_i
+        np.subtract(x, x[cur], out=d)
+        np.multiply(d, d, out=d)
+        np.subtract(y, y[cur], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.subtract(z, z[cur], out=t)
+        np.multiply(t, t, out=t)
+        np.add(d, t, out=d)
+        np.minimum(dist, d, out=dist)
+        cur = int(dist.argmax())
+    return chosen
 
 
 # --- tool models (keypoints, full surface) ----------------------------------------------------
@@ -318,17 +305,12 @@ def tool_model_points(world, tool_index: int, mode: str, num_keypoints: int = 10
 
 # --- tool flow --------------------------------------------------------------------------------
 def tool_flow(points, delta, pivot) -> np.ndarray:
-    """Per-point flow (M, 3) of the SE(3) delta [tx, ty, tz, rx, ry, rz] about `pivot` (world):
-    q -> exp(r) (q - pivot) + pivot + t, flow = that - q. Same dtype as `points` (float32 stays)."""
+    """Per-point flow (M, 3) of the delta about the world point `pivot` (`delta_motion`): where
+    each of the (M, 3) world points q moves, minus q, in metres: (R - I) q + t0. Same dtype as
+    `points` when floating (float32 stays float32), else float64; computed in float64."""
     q = np.asarray(points)
-    d = np.asarray(delta, np.float64).reshape(-1)
-    if d.shape != (6,) or not np.all(np.isfinite(d)):
-        raise ValueError(f"tool_flow: delta must be 6 finite numbers [t, rotvec], got {delta!r}")
-    c = np.asarray(pivot, np.float64).reshape(-1)
-    if c.shape != (3,):
-        raise ValueError(f"tool_flow: pivot must be 3 numbers, got {pivot!r}")
     if q.ndim != 2 or q.shape[1] != 3:
         raise ValueError(f"tool_flow: points must be (M, 3), got shape {q.shape}")
-    rel = q.astype(np.float64) - c
-    flow = rel @ (rotvec_to_matrix(d[3:]) - np.eye(3)).T + d[:3]
+    rot, t0 = delta_motion(delta, pivot)
+    flow = q.astype(np.float64) @ (rot - np.eye(3)).T + t0
     return flow.astype(q.dtype if np.issubdtype(q.dtype, np.floating) else np.float64)

@@ -1,7 +1,10 @@
 """Rigid transforms in numpy: rotation vectors, 4x4 poses, SE(3) deltas about a pivot.
 
 Conventions: a pose is T_world_local (4x4, float64); a rotation vector is axis * angle (rad).
-A delta (t, r) about a pivot p moves a point q to exp(r) (q - p) + p + t (world frame).
+A delta (t, r) about a pivot p moves a point q to exp(r) (q - p) + p + t (world frame, metres):
+`delta_motion` is the one statement of that rule; the tool's pose update (`apply_delta`), the
+flow of its points (fluidsim.pointcloud.tool_flow: the env's and the dataset's flow labels) and
+the learner's ground-truth motion (tfn.data) all come from it.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ def rotvec_to_matrix(rotvec) -> np.ndarray:
     """Rodrigues' formula: (3,) rotation vector -> (3, 3) rotation matrix.
 
     In Python floats, one array built at the end: this runs several times per inner step for every
-    tool, and numpy's per-call cost on 3x3 arrays (~1 us each) would dominate it."""
+    tool, and numpy's fixed per-call cost on 3x3 arrays would dominate it."""
     x, y, z = (float(v) for v in np.asarray(rotvec, dtype=np.float64).reshape(3))
     angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
@@ -68,7 +71,7 @@ def check_pose(pose, what: str = "pose") -> np.ndarray:
     """Validate a 4x4 rigid pose (finite, orthonormal rotation, det +1); return it as float64.
 
     The tolerances are np.allclose's (|a - b| <= atol + 1e-5 |b|), written out: allclose itself
-    costs ~35 us per call, and a pose is checked every inner step."""
+    is slow for 4x4 arrays, and a pose is checked every inner step."""
     p = np.asarray(pose, dtype=np.float64)
     if p.shape != (4, 4):
         raise ValueError(f"{what} must be a 4x4 matrix, got shape {p.shape}")
@@ -82,20 +85,33 @@ def check_pose(pose, what: str = "pose") -> np.ndarray:
     return p
 
 
+def delta_motion(delta, pivot) -> tuple[np.ndarray, np.ndarray]:
+    """The SE(3) delta [tx, ty, tz, rx, ry, rz] about the world point `pivot` as the map
+    q -> R q + t0 (world frame, metres, float64): R = exp(r), t0 = pivot + t - R pivot, i.e. a
+    point q moves to R (q - pivot) + pivot + t. Returns (R (3, 3), t0 (3,))."""
+    d = np.asarray(delta, np.float64).reshape(-1)
+    c = np.asarray(pivot, np.float64).reshape(-1)
+    # d @ d is finite exactly when every entry is (and |d| < 1e154): one numpy call, not two, on
+    # the simulator's per-substep path
+    if d.shape != (6,) or not math.isfinite(float(d @ d)):
+        raise ValueError(f"delta must be 6 finite numbers [t, rotvec], got {delta!r}")
+    if c.shape != (3,):
+        raise ValueError(f"pivot must be 3 numbers, got {pivot!r}")
+    rot = rotvec_to_matrix(d[3:])
+    return rot, (c + d[:3]) - rot @ c
+
+
 def apply_delta(pose, pivot_local, delta) -> np.ndarray:
-    """Apply an SE(3) delta [tx, ty, tz, rx, ry, rz] (world frame, about the pivot) to a pose.
+    """Apply an SE(3) delta [tx, ty, tz, rx, ry, rz] (world frame, about the pivot) to a pose:
+    the new pose is the motion q -> R q + t0 of `delta_motion` about the pivot's world position
+    composed with the old one.
 
     pivot_local: the pivot in the tool's own frame. Returns the new 4x4 pose.
     """
     pose = np.asarray(pose, dtype=np.float64)
-    d = np.asarray(delta, dtype=np.float64).reshape(6)
-    rot = rotvec_to_matrix(d[3:])
-    pivot_world = pose[:3, :3] @ np.asarray(pivot_local, float) + pose[:3, 3]
-    new = np.eye(4)
-    new[:3, :3] = rot @ pose[:3, :3]
-    new_pivot = pivot_world + d[:3]
-    new[:3, 3] = new_pivot - new[:3, :3] @ np.asarray(pivot_local, float)
-    return new
+    motion = np.eye(4)
+    motion[:3, :3], motion[:3, 3] = delta_motion(delta, pose[:3, :3] @ np.asarray(pivot_local, float) + pose[:3, 3])
+    return motion @ pose
 
 
 def delta_between(pose_a, pose_b, pivot_local) -> np.ndarray:

@@ -8,7 +8,7 @@ import pytest
 from fluidsim.camera import Camera
 from fluidsim.pointcloud import CloudSpec, farthest_point_indices, subsample_indices, tool_flow
 from fluidsim.render import ID_BALL, ID_FLUID, tool_id
-from fluidsim.transforms import apply_delta, make_pose, rotvec_to_matrix, transform_points
+from fluidsim.transforms import apply_delta, make_pose, transform_points
 
 
 def test_intrinsics_follow_the_softgym_formula():
@@ -104,13 +104,51 @@ def test_flow_matches_the_action_convention():
     after = transform_points(apply_delta(pose, pivot_local, delta), local)
     pivot_world = transform_points(pose, pivot_local[None])[0]
     np.testing.assert_allclose(tool_flow(before, delta, pivot_world), after - before, atol=1e-12)
-    f32 = tool_flow(before.astype(np.float32), delta, pivot_world)
-    assert f32.dtype == np.float32
-    with pytest.raises(ValueError, match="6 finite"):
-        tool_flow(before, [0, 0, 0], pivot_world)
-    with pytest.raises(ValueError, match=r"\(M, 3\)"):
-        tool_flow(before[:, :2], delta, pivot_world)
-    assert np.allclose(rotvec_to_matrix(np.zeros(3)), np.eye(3))
+
+
+def test_flow_of_float32_points_is_float32():
+    pts = np.random.default_rng(5).normal(size=(20, 3)).astype(np.float32)
+    assert tool_flow(pts, [0.01, 0, 0, 0, 0.1, 0], np.zeros(3)).dtype == np.float32
+
+
+@pytest.mark.parametrize("delta, pivot, points_shape, match", [
+    ([0, 0, 0], (0, 0, 0), (5, 3), "6 finite"),
+    ([0, 0, np.nan, 0, 0, 0], (0, 0, 0), (5, 3), "6 finite"),
+    ([0, 0, 0, 0, np.inf, 0], (0, 0, 0), (5, 3), "6 finite"),
+    ([0] * 6, (0, 0), (5, 3), "3 numbers"),
+    ([0] * 6, (0, 0, 0), (5, 2), r"\(M, 3\)"),
+])
+def test_bad_flow_input_raises(delta, pivot, points_shape, match):
+    with pytest.raises(ValueError, match=match):
+        tool_flow(np.zeros(points_shape), delta, pivot)
+
+
+def test_delta_motion_is_the_rotation_about_the_pivot_plus_the_translation():
+    """q -> R q + t0 moves q to R (q - pivot) + pivot + t, with R the rotation of scipy's
+    Rotation.from_rotvec (an independent Rodrigues), on random deltas up to half a turn. 1e-14:
+    float64 rounding of O(1) numbers."""
+    from scipy.spatial.transform import Rotation
+    from fluidsim.transforms import delta_motion
+
+    rng = np.random.default_rng(6)
+    for _ in range(50):
+        rotvec = rng.normal(size=3)
+        rotvec *= rng.uniform(0, math.pi) / np.linalg.norm(rotvec)
+        delta, pivot = np.r_[rng.normal(size=3) * 0.01, rotvec], rng.normal(size=3)
+        q = rng.normal(size=(10, 3))
+        rot, t0 = delta_motion(delta, pivot)
+        want = Rotation.from_rotvec(rotvec).as_matrix()
+        np.testing.assert_allclose(rot, want, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(q @ rot.T + t0, (q - pivot) @ want.T + pivot + delta[:3], rtol=0, atol=1e-14)
+
+
+def test_zero_delta_leaves_a_pose_exactly_as_it_was():
+    from fluidsim.transforms import delta_motion
+
+    pose = make_pose(np.array([0.3, -0.2, 0.9]), np.array([0.41, 0.17, -0.33]))
+    rot, t0 = delta_motion(np.zeros(6), [0.1, 0.2, 0.3])
+    assert np.array_equal(rot, np.eye(3)) and np.array_equal(t0, np.zeros(3))
+    assert np.array_equal(apply_delta(pose, [0.0, 0.1, 0.0], np.zeros(6)), pose)
 
 
 def test_uniform_subsampling_is_seeded_and_never_repeats():
@@ -121,30 +159,69 @@ def test_uniform_subsampling_is_seeded_and_never_repeats():
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
     assert len(a) == 2000 and len(np.unique(a)) == 2000 and np.all(np.diff(a) > 0)
-    np.testing.assert_array_equal(subsample_indices(pts[:1500], 2000, np.random.default_rng(7)), np.arange(1500))
-    assert len(subsample_indices(pts[:0], 2000, np.random.default_rng(7))) == 0
-    with pytest.raises(ValueError, match="method"):
-        subsample_indices(pts, 10, np.random.default_rng(0), "random")
 
 
-def test_farthest_point_sampling_is_seeded_distinct_and_spread():
+@pytest.mark.parametrize("method", ["uniform", "fps"])
+@pytest.mark.parametrize("n", [0, 1500, 2000])
+def test_subsampling_keeps_every_point_of_a_small_cloud(method, n):
+    pts = np.random.default_rng(0).normal(size=(n, 3))
+    np.testing.assert_array_equal(subsample_indices(pts, 2000, np.random.default_rng(7), method), np.arange(n))
+
+
+@pytest.mark.parametrize("max_points, method, match", [(10, "random", "method"), (-1, "uniform", "max_points")])
+def test_bad_subsampling_arguments_raise(max_points, method, match):
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    with pytest.raises(ValueError, match=match):
+        subsample_indices(pts, max_points, np.random.default_rng(0), method)
+
+
+def test_fps_subsampling_is_seeded_sorted_and_distinct():
     pts = np.random.default_rng(1).uniform(size=(3000, 3))
     a = subsample_indices(pts, 200, np.random.default_rng(5), "fps")
     np.testing.assert_array_equal(a, subsample_indices(pts, 200, np.random.default_rng(5), "fps"))
-    assert len(np.unique(a)) == 200
-    u = subsample_indices(pts, 200, np.random.default_rng(5), "uniform")
+    assert not np.array_equal(a, subsample_indices(pts, 200, np.random.default_rng(6), "fps"))
+    assert len(a) == 200 and np.all(np.diff(a) > 0)
+
+
+def test_fps_spreads_points_out_more_than_a_uniform_draw():
+    pts = np.random.default_rng(1).uniform(size=(3000, 3))
 
     def min_gap(idx):
         d = np.linalg.norm(pts[idx][:, None] - pts[idx][None], axis=-1)
         return d[np.triu_indices(len(idx), 1)].min()
 
-    assert min_gap(a) > 2 * min_gap(u)  # FPS spreads points out; uniform draws clump
-    dup = np.repeat(pts[:4], 3, axis=0)  # 4 distinct points, each 3 times
-    assert len(set(farthest_point_indices(dup, 12).tolist())) == 12
-    order = farthest_point_indices(pts, 5, start=3)
-    assert order[0] == 3 and len(set(order)) == 5
-    with pytest.raises(ValueError, match="0 < k"):
-        farthest_point_indices(pts[:3], 4)
+    fps = subsample_indices(pts, 200, np.random.default_rng(5), "fps")
+    uniform = subsample_indices(pts, 200, np.random.default_rng(5), "uniform")
+    assert min_gap(fps) > 2 * min_gap(uniform)
+
+
+def test_farthest_point_indices_is_the_greedy_rule():
+    """Each pick is the point with the largest distance to those picked before it (float64 brute
+    force on a tie-free cloud), from the given start."""
+    pts = np.random.default_rng(2).uniform(size=(300, 3)).astype(np.float32)
+    got = farthest_point_indices(pts, 60, start=7)
+    d = np.linalg.norm(pts[:, None].astype(np.float64) - pts[None], axis=-1)
+    assert got[0] == 7
+    for j in range(1, 60):
+        assert got[j] == int(np.argmax(d[:, got[:j]].min(axis=1)))
+
+
+def test_farthest_point_indices_never_repeats_among_duplicates():
+    """Once every distinct position is taken the picks go on through the unchosen copies, lowest
+    index first: 4 distinct points, each 3 times, give all 12 indices."""
+    pts = np.repeat(np.random.default_rng(1).uniform(size=(4, 3)), 3, axis=0)
+    got = farthest_point_indices(pts, 12)
+    assert sorted(got.tolist()) == list(range(12))
+    picked_first = set(got[:4].tolist())
+    assert got[4:].tolist() == [i for i in range(12) if i not in picked_first]
+
+
+@pytest.mark.parametrize("shape, k, start, match", [
+    ((3, 3), 4, 0, "0 < k"), ((3, 3), 0, 0, "0 < k"), ((3, 3), 2, 3, "start"), ((5, 2), 2, 0, r"\(N, 3\)"),
+])
+def test_bad_farthest_point_arguments_raise(shape, k, start, match):
+    with pytest.raises(ValueError, match=match):
+        farthest_point_indices(np.zeros(shape), k, start)
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -268,14 +268,3 @@ def test_cloud_variants(scene, renderer):
     assert feats.shape == (2000, 6) and np.all(feats[:, 3:].sum(1) == 1)
     np.testing.assert_array_equal(feats[np.arange(2000), 3 + cloud.classes], 1)
     assert cloud.features(segmented=False).shape == (2000, 3)
-
-
-def test_fps_kernel_matches_numpy(world, monkeypatch):
-    """The Taichi FPS kernel (CPU backend) and the numpy path pick the same indices (both float32)."""
-    from fluidsim import pointcloud
-
-    pts = np.random.default_rng(2).normal(size=(700, 3)).astype(np.float32)
-    fast = pointcloud.farthest_point_indices(pts, 300, 5)
-    monkeypatch.setattr(pointcloud, "initialized_arch", lambda: None)
-    np.testing.assert_array_equal(pointcloud.farthest_point_indices(pts, 300, 5), fast)
-    assert len(np.unique(fast)) == 300 and fast[0] == 5

@@ -1,12 +1,11 @@
 """PointNet++ parts and networks: sizes, module tree, padding, per-cloud sampling, no-skip ablation."""
 import contextlib
-import math
 
 import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+torch.set_num_threads(1)   # small tensors; and on a busy 2-vCPU machine a spinning 2nd thread slows every op
 
 from tfn.networks import (Hierarchy, PointNet2Classification, PointNet2Segmentation, build_plan,
                           collate_plans, count_parameters)
@@ -60,19 +59,28 @@ def test_module_tree_and_parameter_count():
     assert "MLP(1024, 512, 256, 6)" in repr(cls_net)
 
 
-def test_output_shapes_and_bad_input():
+def test_output_shapes():
     pos, x, counts = _clouds([100, 70], c=3)
     seg = PointNet2Segmentation(3, hierarchy=SMALL).eval()
     cls = PointNet2Classification(3, hierarchy=SMALL).eval()
     with torch.no_grad():
         assert seg(pos, x, counts).shape == (2, 100, 3)
         assert cls(pos, x, counts).shape == (2, 6)
-    with pytest.raises(ValueError, match="input channels"):
-        seg(pos, x[..., :2], counts)
-    with pytest.raises(ValueError, match="pos must be"):
-        seg(pos[..., :2], x, counts)
-    with pytest.raises(ValueError, match="counts"):
-        seg(pos, x, torch.tensor([101, 5]))
+
+
+@pytest.mark.parametrize("bad, match", [("features", "input channels"), ("pos", "pos must be"),
+                                        ("counts", "counts")])
+def test_bad_network_input_raises(bad, match):
+    pos, x, counts = _clouds([100, 70], c=3)
+    if bad == "features":
+        x = x[..., :2]
+    elif bad == "pos":
+        pos = pos[..., :2]
+    else:
+        counts = torch.tensor([101, 5])
+    seg = PointNet2Segmentation(3, hierarchy=SMALL).eval()
+    with torch.no_grad(), pytest.raises(ValueError, match=match):
+        seg(pos, x, counts)
 
 
 def _fps_reference(pts, m):
@@ -168,7 +176,7 @@ def test_training_mode_batchnorm_ignores_padding():
 def test_native_kernels_match_pytorch_reference():
     """The C kernels give the indices of the PyTorch code (random clouds: no distance ties), and
     interpolation weights equal to float32 rounding (1e-6)."""
-    from tfn import native, pointops
+    from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     pos, x, counts = _clouds([300, 170], seed=5)
@@ -186,7 +194,7 @@ def test_native_kernels_match_pytorch_reference():
 def test_max_over_neighbours_gradient_with_repeated_neighbours():
     """Repeated filler neighbours (exact ties) share the gradient: each source point's total equals
     max(dim)'s pick-one gradient."""
-    from tfn.modules import max_over_neighbours
+    from tfn.fused import max_over_neighbours
     from tfn.pointops import batched_gather
     feats = torch.randn(1, 5, 4, dtype=torch.float64, requires_grad=True)
     nbr = torch.tensor([[[0, 1, 1, 1], [2, 3, 4, 2]]])
@@ -200,7 +208,7 @@ def test_max_over_neighbours_gradient_with_repeated_neighbours():
 
 def test_max_over_neighbours_gradcheck():
     """The custom max backward (ties shared) passes gradcheck on tie-free double input."""
-    from tfn.modules import max_over_neighbours
+    from tfn.fused import max_over_neighbours
     x = torch.randn(2, 3, 5, 4, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(max_over_neighbours, (x,))
 
@@ -265,17 +273,17 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
     outputs (blocked matmuls + C max): equal maxima; with 64 (the register kernel, float32 sums
     rounded once, 13 rows: a padded 4-row tile) against the float32 product: maxima within one bf16
     rounding (2^-8 relative), gradients 1e-2 of the scale (bf16 rounding of the gradients)."""
-    from tfn import modules, native
+    from tfn import fused, native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     g = torch.Generator().manual_seed(4)
-    old = modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS
-    modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS = 2000     # several forward blocks
+    old = fused._LinearMaxOverNeighbours.BLOCK_ELEMENTS
+    fused._LinearMaxOverNeighbours.BLOCK_ELEMENTS = 2000     # several forward blocks
     try:
         x = torch.randn(50, 13, 24, generator=g).to(dtype).requires_grad_()
         w = torch.randn(cout, 24, generator=g).to(dtype).requires_grad_()
         grad = torch.randn(50, cout, generator=g).to(dtype)
-        y = modules.linear_max_over_neighbours(x, w)
+        y = fused.linear_max_over_neighbours(x, w)
         y.backward(grad)
         gx, gw = x.grad.clone(), w.grad.clone()
         register_kernel = cout == 64 and dtype == torch.bfloat16 and native.linear_max(
@@ -287,7 +295,7 @@ def test_fused_linear_max_matches_dense_product_then_max(dtype, cout):
         y_ref = torch.nn.functional.linear(x, w).max(dim=-2).values
         y_ref.backward(grad)
     finally:
-        modules._LinearMaxOverNeighbours.BLOCK_ELEMENTS = old
+        fused._LinearMaxOverNeighbours.BLOCK_ELEMENTS = old
     if register_kernel:
         torch.testing.assert_close(y.float(), y_ref.detach(), rtol=2 ** -8, atol=0)
     elif dtype == torch.float32 and cout % 16 == 0:
@@ -323,28 +331,50 @@ def test_native_ball_query_with_distance_ties():
             assert (idx[q, m:] == chosen[0]).all() and np.isinf(d2[q, m:]).all()
 
 
-def test_native_fps_ties_and_threaded_knn():
-    """On a lattice (exact distance ties everywhere) the C farthest point sampling picks the
-    PyTorch loop's indices (ties to the lowest index, the vectorised argmax included); the C
-    neighbour search split over 2 or 3 threads returns exactly the single-thread arrays (each
-    query is computed alone), for a ball query and for a k-NN."""
+@pytest.mark.parametrize("n, m, start", [(1500, 450, 0), (1500, 1000, 17), (60, 60, 5)])
+def test_native_fps_matches_the_numpy_rule_with_ties(n, m, start):
+    """On a lattice (exact distance ties everywhere, duplicate points) the C farthest point
+    sampling picks exactly the indices of fluidsim's numpy definition: ties to the lowest index
+    (the vectorised argmax included), never a chosen index again, also once every occupied site
+    is taken (m = 1000 > 729 sites) and up to m = n."""
+    from fluidsim.pointcloud import farthest_point_indices
+    from tfn import native
+    if native.library() is None:
+        pytest.skip("no C compiler: the numpy rule is the only one")
+    pts = (np.random.default_rng(3).integers(0, 9, (n, 3)) * 0.05).astype(np.float32)   # 729 sites
+    got = native.fps(pts, m, start)
+    np.testing.assert_array_equal(got, farthest_point_indices(pts, m, start))
+    assert got[0] == start and len(np.unique(got)) == m
+
+
+def test_farthest_point_sample_is_the_same_with_and_without_the_c_kernel():
+    """tfn.pointops.farthest_point_sample gives the same padded indices through the C kernel and
+    through fluidsim's numpy fallback (a batch with a padded cloud)."""
     from tfn import native, pointops
+    if native.library() is None:
+        pytest.skip("no C compiler: the numpy rule is the only one")
+    pos, _, counts = _clouds([300, 170], seed=6)
+    got = {}
+    for use in (True, False):
+        with _native_if(use, "pointops"):
+            got[use] = pointops.farthest_point_sample(pos, counts, 0.3)
+    assert torch.equal(got[True][0], got[False][0]) and torch.equal(got[True][1], got[False][1])
+
+
+@pytest.mark.parametrize("k, r2, index_order", [(64, 0.04, True), (3, -1.0, False)])
+def test_native_knn_is_independent_of_threads(k, r2, index_order):
+    """The C neighbour search split over 2 or 3 threads returns exactly the single-thread arrays
+    (each query is computed alone), for a ball query and for a k-NN, on a lattice (ties)."""
+    from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     rng = np.random.default_rng(3)
     pts = (rng.integers(0, 9, (1500, 3)) * 0.05).astype(np.float32)      # 729 sites: duplicates too
-    pos, counts = torch.from_numpy(pts)[None], torch.tensor([1500])
-    got = {}
-    for use in (True, False):
-        with _native_if(use, "pointops"):
-            got[use] = pointops.farthest_point_sample(pos, counts, 0.3)[0]
-    assert torch.equal(got[True], got[False])
     queries = pts[rng.choice(1500, 700)]
-    for k, r2, order in ((64, 0.04, True), (3, -1.0, False)):
-        one = native.knn(pts, queries, k, r2, order, threads=1)
-        for threads in (2, 3):
-            many = native.knn(pts, queries, k, r2, order, threads=threads)
-            assert np.array_equal(one[0], many[0]) and np.array_equal(one[1], many[1])
+    one = native.knn(pts, queries, k, r2, index_order, threads=1)
+    for threads in (2, 3):
+        many = native.knn(pts, queries, k, r2, index_order, threads=threads)
+        assert np.array_equal(one[0], many[0]) and np.array_equal(one[1], many[1])
 
 
 def _randomise_batch_norm(net, seed):
@@ -372,7 +402,7 @@ def test_fused_pointnet_inference_matches_float32(module):
     layers give ~1% of the output's scale; allowed: 3% of the scale, and at most twice the PyTorch
     bf16 path's largest error. Padded centres (NaN padding points) and neighbour counts that are
     not a multiple of the kernels' row tiles (4 and 6) are included."""
-    from tfn import modules, native
+    from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     torch.manual_seed(0)
@@ -476,7 +506,7 @@ def test_fused_batch_norm_relu_matches_pytorch(dtype):
     output, the input/weight/bias gradients and the running statistics. float32: 1e-5 of the scale
     (summation order); bf16: 1e-2 of the scale (outputs and gradients are rounded to bf16, 2^-8,
     once here and once in PyTorch); the rows split over three threads."""
-    from tfn import modules, native
+    from tfn import fused, native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     g = torch.Generator().manual_seed(5)
@@ -493,7 +523,7 @@ def test_fused_batch_norm_relu_matches_pytorch(dtype):
         torch.set_num_threads(3)                 # the native passes split the rows over 3 threads
         try:
             with _native_if(use, "bn_relu"):
-                y = modules.batch_norm_relu_train(zz, bn)
+                y = fused.batch_norm_relu_train(zz, bn)
                 y.backward(gy)
         finally:
             torch.set_num_threads(threads)
@@ -511,7 +541,7 @@ def test_native_grouped_first_layer_matches_gather_and_matmul(dtype):
     three threads) against gather + matmul in float64: values and the gradients of p (a scatter)
     and r. float32: 1e-5 of the scale (summation order); bf16 output/gradient: 2^-8 relative per
     element (one rounding) and 1e-2 of the scale for the gradients summed from bf16 rows."""
-    from tfn import modules, native
+    from tfn import fused, native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     g = torch.Generator().manual_seed(8)
@@ -526,7 +556,7 @@ def test_native_grouped_first_layer_matches_gather_and_matmul(dtype):
     threads = torch.get_num_threads()
     torch.set_num_threads(3)
     try:
-        z = modules._GroupedFirstLayer.apply(p, r, pos, centres, nbr, rows, dtype)
+        z = fused._GroupedFirstLayer.apply(p, r, pos, centres, nbr, rows, dtype)
         z.backward(grad)
     finally:
         torch.set_num_threads(threads)
@@ -543,5 +573,18 @@ def test_native_grouped_first_layer_matches_gather_and_matmul(dtype):
         tol = 1e-2
     for ours, want in ((p.grad, p64.grad), (r.grad, r64.grad)):
         torch.testing.assert_close(ours.double(), want, rtol=0, atol=tol * float(want.abs().max()))
-    with pytest.raises(ValueError, match="nbr indices"):
-        native.grouped_affine(p, r, pos, centres, nbr + np_, rows, dtype, 1)
+
+
+@pytest.mark.parametrize("bad", ["nbr", "rows"])
+def test_native_grouped_first_layer_rejects_indices_out_of_range(bad):
+    from tfn import native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    pos, centres = torch.rand(20, 3), torch.rand(5, 3)
+    nbr, rows = torch.randint(0, 20, (5, 4)), torch.arange(5)
+    if bad == "nbr":
+        nbr = nbr + 20
+    else:
+        rows = rows + 1
+    with pytest.raises(ValueError, match=f"{bad} indices"):
+        native.grouped_affine(torch.randn(20, 8), torch.randn(8, 3), pos, centres, nbr, rows, torch.float32, 1)

@@ -1,15 +1,13 @@
 """Policies in the env's action convention, flow labels, losses, and the overfit test."""
-import math
-
 import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+torch.set_num_threads(1)   # small tensors; and on a busy 2-vCPU machine a spinning 2nd thread slows every op
 from scipy.spatial.transform import Rotation
 
 from tasks.dataset import DatasetWriter, DemoDataset
-from tfn.data import FlowDataset, collate, obs_to_batch
+from tfn.data import FlowDataset, collate
 from tfn.losses import consistency_loss, point_matching_loss
 from tfn.policies import PolicyConfig, TaskSpec, build_policy
 
@@ -62,20 +60,34 @@ def test_toolflownet_act_recovers_action_about_pivot():
     np.testing.assert_allclose(policy6.act(obs), action, atol=2e-6)
 
 
-def test_directvector_act_and_bad_obs():
+def test_directvector_act_gives_a_finite_action():
     rng = np.random.default_rng(1)
     policy = build_policy(PolicyConfig(method="directvector", **SMALL), SPEC3)
     a = policy.act(_obs(rng, [0, 0, 0]))
     assert a.shape == (3,) and np.isfinite(a).all()
-    with pytest.raises(ValueError, match="classes must lie"):
-        policy.act({**_obs(rng, [0, 0, 0]), "classes": np.full(100, 3)})
-    with pytest.raises(ValueError, match="lacks 'pivot'"):
-        policy.act({"points": np.zeros((3, 3)), "classes": np.zeros(3)})
+
+
+@pytest.mark.parametrize("bad, match", [("classes", "classes must lie"), ("no_pivot", "lacks 'pivot'")])
+def test_bad_observation_raises(bad, match):
+    rng = np.random.default_rng(1)
+    policy = build_policy(PolicyConfig(method="directvector", **SMALL), SPEC3)
+    if bad == "classes":
+        obs = {**_obs(rng, [0, 0, 0]), "classes": np.full(100, 3)}
+    else:
+        obs = {"points": np.zeros((3, 3)), "classes": np.zeros(3)}
+    with pytest.raises(ValueError, match=match):
+        policy.act(obs)
+
+
+def test_unknown_method_raises():
     with pytest.raises(ValueError, match="unknown method"):
         build_policy(PolicyConfig(method="nope"), SPEC3)
-    for method in ("toolflownet", "directvector"):
-        with pytest.raises(ValueError, match=rf"{method} loss must be one of \['.*'\], got 'l1'"):
-            build_policy(PolicyConfig(method=method, loss="l1", **SMALL), SPEC3)
+
+
+@pytest.mark.parametrize("method", ["toolflownet", "directvector"])
+def test_unknown_loss_raises(method):
+    with pytest.raises(ValueError, match=rf"{method} loss must be one of \['.*'\], got 'l1'"):
+        build_policy(PolicyConfig(method=method, loss="l1", **SMALL), SPEC3)
 
 
 def _write_demo_dataset(path, clouds, actions, pivots):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+torch.set_num_threads(1)   # small tensors; and on a busy 2-vCPU machine a spinning 2nd thread slows every op
 from scipy.spatial.transform import Rotation
 
 from tfn.geometry import motion_to_action, action_to_motion, so3_exp, so3_log
@@ -102,11 +102,11 @@ def test_degenerate_inputs_defined_and_flagged(case):
     assert torch.isfinite(flow.grad).all()
 
 
-def test_shape_errors():
-    with pytest.raises(ValueError, match="B, N, 3"):
-        weighted_procrustes(torch.zeros(2, 5, 2), torch.zeros(2, 5, 2), torch.ones(2, 5))
-    with pytest.raises(ValueError, match="weights"):
-        weighted_procrustes(torch.zeros(2, 5, 3), torch.zeros(2, 5, 3), torch.ones(2, 4))
+@pytest.mark.parametrize("points_shape, weights_shape, match", [((2, 5, 2), (2, 5), "B, N, 3"),
+                                                               ((2, 5, 3), (2, 4), "weights")])
+def test_shape_errors(points_shape, weights_shape, match):
+    with pytest.raises(ValueError, match=match):
+        weighted_procrustes(torch.zeros(points_shape), torch.zeros(points_shape), torch.ones(weights_shape))
 
 
 def test_action_conversions_round_trip():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)   # small tensors; and a spinning 2nd thread on a busy 2-vCPU machine costs 20x
+torch.set_num_threads(1)   # small tensors: a second thread only waits
 import yaml
 
 from tfn import checkpoint

@@ -1,7 +1,8 @@
 """tfn: ToolFlowNet (Seita et al., CoRL 2022) and its baselines, learnt from segmented point clouds.
 
-Layers: pointops (sampling, neighbours) -> modules (PointNet++ parts) -> networks -> svd / losses
--> policies (methods by name) -> train / evaluate (config + workspace). Units: metres, radians,
+Layers: pointops (sampling, neighbours) -> modules (PointNet++ parts; fused: their fast paths
+through the native kernels) -> networks -> svd / losses -> policies (methods by name) -> train /
+evaluate (config + workspace). Units: metres, radians,
 world frame y up; actions in the convention of docs/interfaces.md.
 """
 import os

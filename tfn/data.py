@@ -2,9 +2,10 @@
 
 Per step: the cloud (world frame, metres) is subsampled to at most `max_points` points (a fixed,
 seeded choice per step so cached indices stay valid), classes become one-hot features, and the
-labels are derived from the executed action `a` about the pivot (docs/interfaces.md):
-R* = exp(a_r), t0* = pivot + a_t - R* pivot, so a point p moves to R* p + t0*; the flow label is
-(R* p + t0* - p) * scale on tool points (class 0) and 0 elsewhere.
+labels are derived from the executed action `a` about the pivot (docs/interfaces.md) by
+fluidsim.transforms.delta_motion, the env's own rule: a point p moves to R* p + t0* with
+R* = exp(a_r), t0* = pivot + a_t - R* pivot; the flow label is fluidsim.pointcloud.tool_flow
+(R* p + t0* - p, metres) times `scale` on tool points (class 0) and 0 elsewhere.
 
 With a `Hierarchy`, each sample also carries its PointNet++ plan (sampling and neighbour indices),
 computed once and cached in memory (int16/int32), since it depends only on the cloud.
@@ -15,7 +16,9 @@ from typing import Sequence
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
+
+from fluidsim.pointcloud import tool_flow
+from fluidsim.transforms import delta_motion
 
 from .networks import Hierarchy, build_plan, collate_plans
 
@@ -41,14 +44,6 @@ def prepare_cloud(points: np.ndarray, classes: np.ndarray, num_classes: int, max
         keep = np.sort(np.random.default_rng(seed).choice(points.shape[0], max_points, replace=False))
         points, classes = points[keep], classes[keep]
     return points, classes
-
-
-def action_motion(action: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """6-vector action about `pivot` -> (R (3, 3), t0 (3,)) float64 with q -> R q + t0."""
-    action = np.asarray(action, np.float64)
-    pivot = np.asarray(pivot, np.float64)
-    rot = Rotation.from_rotvec(action[3:]).as_matrix()
-    return rot, pivot + action[:3] - rot @ pivot
 
 
 def _compact(t: torch.Tensor) -> torch.Tensor:
@@ -90,10 +85,10 @@ class FlowDataset(torch.utils.data.Dataset):
         step = self.demos.step(i, t)
         seed = int(self.demos.manifest["episodes"][i]["seed"]) * 100003 + t
         pts, cls = prepare_cloud(step["points"], step["classes"], self.num_classes, self.max_points, seed)
-        rot, t0 = action_motion(step["action"], step["pivot"])
+        rot, t0 = delta_motion(step["action"], step["pivot"])
         tool = cls == TOOL_CLASS
-        p64 = pts.astype(np.float64)
-        flow = np.where(tool[:, None], (p64 @ rot.T + t0 - p64) * self.scale, 0.0)
+        flow = tool_flow(pts.astype(np.float64), step["action"], step["pivot"])
+        flow = np.where(tool[:, None], flow * self.scale, 0.0)
         pos = torch.from_numpy(pts)
         sample = {
             "pos": pos, "x": torch.nn.functional.one_hot(torch.from_numpy(cls), self.num_classes).float(),

@@ -4,6 +4,9 @@ Feature tensors are (B, L, C) at every level L of the hierarchy, with per-cloud 
 a cloud's count are padding. The MLPs are applied to real rows only, so padding never enters a
 BatchNorm statistic, a max or an interpolation. Positions are metres in the world frame.
 
+This is the reference code, in PyTorch ops. Where a native kernel computes the same function
+(CPU, the sizes it covers), a module hands its forward to tfn.fused, which returns None otherwise.
+
 The names and reprs follow PyTorch Geometric's PointNet++ examples so the module tree prints as in
 the ToolFlowNet paper's appendix (`SAModule(conv=PointNetConv(local_nn=MLP(5, 64, 64, 128)))`).
 """
@@ -14,167 +17,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
-from . import native
+from . import fused
 from .pointops import batched_gather, interpolate
-
-
-class _MaxOverNeighbours(torch.autograd.Function):
-    """max over dim -2 of (..., K, C), the PyTorch path (the training path of PointNetConv is the
-    fused `linear_max_over_neighbours`; this one serves other devices and dtypes). Forward by
-    amax; the gradient is shared equally among exact ties, which only occur for the repeated
-    filler neighbours of a ball query (copies of one point), so each point gets the same total
-    gradient as with max(dim)'s pick-one rule."""
-
-    @staticmethod
-    def forward(ctx, x):
-        y = x.amax(dim=-2)
-        ctx.save_for_backward(x, y)
-        return y
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, y = ctx.saved_tensors
-        mask = x == y.unsqueeze(-2)
-        # ties per (row, channel), K <= 255; summing the bool mask viewed as uint8 in uint8 avoids
-        # a full-size int conversion (measured 3 ms vs 176 ms for 8000 x 64 x 128)
-        count = mask.view(torch.uint8).sum(-2, keepdim=True, dtype=torch.uint8)
-        return torch.where(mask, (grad.unsqueeze(-2) / count).to(x.dtype), 0)
-
-
-def _native_max_ok(x: torch.Tensor) -> bool:
-    return (x.device.type == "cpu" and x.is_contiguous() and x.shape[-2] <= 255
-            and x.shape[-1] <= native.MAX_OVER_K_CHANNELS
-            and str(x.dtype).split(".")[-1] in native.MAX_OVER_K_DTYPES and native.available("linear_max"))
-
-
-class _LinearMaxOverNeighbours(torch.autograd.Function):
-    """y = max over dim -2 of (x @ w.T), x (M, K, C_in), w (C_out, C_in), with max(dim)'s
-    pick-one gradient, never materialising the (M, K, C_out) product: the forward multiplies
-    blocks of neighbourhoods that stay in the cache and keeps only maxima and a uint8 argmax (one
-    C pass, ~10x cheaper than max(dim)); the backward (tfn.native) sends each channel's gradient
-    through its argmax row only, C_out * C_in multiply-adds per neighbourhood instead of K times
-    that in two dense products and an amax-mask backward, which were a third of the training
-    step. The same function and gradient as `x @ w.T` then max(dim) (float32 accumulation)."""
-
-    BLOCK_ELEMENTS = 1 << 20     # product elements per forward block (2 MB in bfloat16)
-
-    @staticmethod
-    def forward(ctx, x, w):
-        m, k, _ = x.shape
-        cout = w.shape[0]
-        fused = None
-        if x.dtype == torch.bfloat16 and w.shape[1] % 2 == 0:
-            # one pass in registers (AVX512-BF16), the maximum of the float32 sums
-            fused = native.linear_max(x, native.vnni_pairs(w), torch.get_num_threads())
-        elif x.dtype == torch.float32 and cout % 16 == 0:
-            # one pass in registers (float32 tiles with FMA)
-            fused = native.linear_max(x, native.panels16(w), torch.get_num_threads())
-        if fused is not None:
-            y, arg = fused
-        else:
-            y = torch.empty((m, cout), dtype=x.dtype)
-            arg = torch.empty((m, cout), dtype=torch.uint8)
-            wt = w.t()
-            rows = max(1, _LinearMaxOverNeighbours.BLOCK_ELEMENTS // (k * cout))
-            for lo in range(0, m, rows):
-                hi = min(m, lo + rows)
-                native.max_over_k(torch.matmul(x[lo:hi], wt), y[lo:hi], arg[lo:hi])
-        ctx.save_for_backward(x, w, arg)
-        return y
-
-    @staticmethod
-    def backward(ctx, grad):
-        x, w, arg = ctx.saved_tensors
-        dx, dw = native.linear_max_backward(grad, arg, x, w)
-        return dx, dw.to(w.dtype)
-
-
-def linear_max_over_neighbours(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """(M, K, C_in), (C_out, C_in) -> (M, C_out): max over K of x @ w.T (fused when native)."""
-    if (x.requires_grad or w.requires_grad) and _native_max_ok(x) and x.dtype == w.dtype \
-            and w.shape[0] <= native.MAX_OVER_K_CHANNELS:
-        return _LinearMaxOverNeighbours.apply(x, w)
-    return max_over_neighbours(nn.functional.linear(x, w))
-
-
-def max_over_neighbours(x: torch.Tensor) -> torch.Tensor:
-    """(..., K, C) -> (..., C)."""
-    if not x.requires_grad:
-        return x.amax(dim=-2)
-    return _MaxOverNeighbours.apply(x)
-
-
-class _GroupedFirstLayer(torch.autograd.Function):
-    """The first Linear of a PointNet layer on its neighbour rows from the per-point part p = W_x x
-    (Np, C) and r = W_rel (C, 3): z[t, q] = p[j] + r (pos_j - c_i), i = rows[t], j = nbr[i, q], in one
-    native pass (tfn.native.grouped_affine) instead of a gather, a concatenation and a K = 6 matmul;
-    its backward scatters into p and reduces into r. float32 arithmetic, z in the compute dtype."""
-
-    @staticmethod
-    def forward(ctx, p, r, pos, centres, nbr, rows, dtype):
-        threads = torch.get_num_threads()
-        z = native.grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads)
-        ctx.save_for_backward(pos, centres, nbr, rows)
-        ctx.num_points, ctx.threads, ctx.p_dtype, ctx.r_dtype = p.shape[0], threads, p.dtype, r.dtype
-        return z
-
-    @staticmethod
-    def backward(ctx, grad):
-        pos, centres, nbr, rows = ctx.saved_tensors
-        dp, dr = native.grouped_affine_backward(grad, pos, centres, nbr, rows, ctx.num_points, ctx.threads)
-        return dp.to(ctx.p_dtype), dr.to(ctx.r_dtype), None, None, None, None, None
-
-
-class _BatchNormReLU(torch.autograd.Function):
-    """relu(batch_norm(z)) in training mode (batch statistics), z (M, C), fused in tfn.native: the
-    forward makes two passes over memory instead of five, the backward two instead of eight (the
-    ReLU mask is recomputed from z, which BatchNorm's backward keeps anyway). The same function and
-    gradients as the two PyTorch ops up to float rounding. Returns (y, batch mean, biased batch
-    variance); the caller updates the running statistics."""
-
-    @staticmethod
-    def forward(ctx, z, weight, bias, eps):
-        threads = torch.get_num_threads()
-        y, mean, var, a, b = native.bn_relu_forward(z, weight, bias, eps, threads)
-        ctx.save_for_backward(z, weight, mean.float(), (var + eps).rsqrt().float(), a, b)
-        ctx.threads = threads
-        ctx.mark_non_differentiable(mean, var)
-        return y, mean, var
-
-    @staticmethod
-    def backward(ctx, grad, _grad_mean, _grad_var):
-        z, weight, mean, invstd, a, b = ctx.saved_tensors
-        dz, dgamma, dbeta = native.bn_relu_backward(grad, z, weight, mean, invstd, a, b, ctx.threads)
-        return dz, dgamma.to(weight.dtype), dbeta.to(weight.dtype), None
-
-
-def batch_norm_relu_train(x: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
-    """relu(bn(x)) for x (M, C) in training mode, updating bn's running statistics (momentum) as
-    nn.BatchNorm1d does; natively fused where it applies, else the two PyTorch ops."""
-    fused = (x.device.type == "cpu" and x.ndim == 2 and x.is_contiguous() and x.shape[0] > 1
-             and x.dtype in (torch.float32, torch.bfloat16) and bn.affine and bn.track_running_stats
-             and bn.momentum is not None and native.available("bn_relu"))
-    if not fused:
-        x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True,
-                                     bn.momentum, bn.eps)
-        return torch.relu_(x)
-    y, mean, var = _BatchNormReLU.apply(x, bn.weight, bn.bias, bn.eps)
-    m = x.shape[0]
-    with torch.no_grad():
-        bn.running_mean.mul_(1 - bn.momentum).add_(mean.to(bn.running_mean.dtype), alpha=bn.momentum)
-        bn.running_var.mul_(1 - bn.momentum).add_((var * (m / (m - 1))).to(bn.running_var.dtype),
-                                                  alpha=bn.momentum)
-    return y
-
-
-def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
-    """Training-mode dropout: zero each element with probability p, scale the rest by 1 / (1 - p).
-    The same distribution as nn.functional.dropout; its keep mask comes from torch.rand (the global
-    torch generator) instead of bernoulli_, which is ~3x slower on this CPU (72 vs 24 ms for 6M)."""
-    if not 0 <= p < 1:
-        raise ValueError(f"dropout probability must be in [0, 1), got {p}")
-    keep = torch.rand(x.shape, device=x.device) >= p
-    return x * keep.to(x.dtype).mul_(1.0 / (1.0 - p))
 
 
 class MLP(nn.Module):
@@ -196,23 +40,23 @@ class MLP(nn.Module):
         # statistics and optimiser state stay float32 (set by tfn.policies via set_compute_dtype)
         self.compute_dtype = torch.float32
         self._eval_cache = None
-        self._fused_cache = None          # see _fused_eval_weights
 
     def _folded_state(self) -> list:
         """The tensors the folded eval layers depend on, read straight from the Linear and BatchNorm
-        modules (walking the module tree with parameters()/buffers() costs ~0.3 ms per act())."""
+        modules (cheaper than walking the module tree with parameters()/buffers() on every act())."""
         state = [t for lin in self.lins for t in (lin.weight, lin.bias) if t is not None]
         if self.norms is not None:
             state += [t for bn in self.norms for t in (bn.weight, bn.bias, bn.running_mean, bn.running_var)
                       if t is not None]
         return state
 
-    def eval_layers(self) -> list:
-        """Eval under no_grad: per Linear (weight, bias, None) in the compute dtype with every
-        BatchNorm folded in (cached until a parameter or statistic changes; see _layers)."""
+    def eval_layers(self, dtype: torch.dtype | None = None) -> list:
+        """Eval under no_grad: per Linear (weight, bias, None) in `dtype` (default: the compute
+        dtype) with every BatchNorm folded in (cached until a parameter or statistic changes, or
+        another dtype is asked for; see _layers)."""
         if self.training or torch.is_grad_enabled():
             raise ValueError("eval_layers is for eval mode under torch.no_grad()")
-        return self._layers(False, True)
+        return self._layers(False, True, dtype)
 
     def _layers(self, first_applied: bool, last_bias: bool, dtype: torch.dtype | None = None) -> list:
         """Per Linear: (weight, bias or None, BatchNorm to apply after it or None), weights in
@@ -257,7 +101,7 @@ class MLP(nn.Module):
             if i == last:
                 break
             if bn is not None and self.training:
-                x = batch_norm_relu_train(x, bn)
+                x = fused.batch_norm_relu_train(x, bn)
                 bn.num_batches_tracked.add_(1)
             else:
                 if bn is not None:
@@ -266,7 +110,7 @@ class MLP(nn.Module):
                 # in place: neither batch_norm's nor linear's backward needs its output
                 x = torch.relu_(x)
             if self.dropout > 0 and self.training:
-                x = dropout(x, self.dropout)
+                x = fused.dropout(x, self.dropout)
         return x
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
@@ -295,53 +139,16 @@ class MLP(nn.Module):
         return f"MLP({', '.join(str(c) for c in self.channels)})"
 
 
-def _fused_eval_weights(mlp: "MLP", dtype: torch.dtype):
-    """Eval weights of a 3-layer MLP for the fused kernels (tfn.native.pointnet_max):
-    (W1x, b1, R, W2, b2, W3, b3) with BatchNorm folded, float32 except W2, W3, packed for the
-    kernel of `dtype` (bf16 VNNI pairs or float32 panels); R = the first layer's columns for the
-    3 relative coordinates. Cached with the folded layers (MLP._layers)."""
-    layers = mlp._layers(False, True, torch.float32)
-    if mlp._fused_cache is not None and mlp._fused_cache[0] is layers and mlp._fused_cache[1] == dtype:
-        return mlp._fused_cache[2]
-    (w1, b1, _), (w2, b2, _), (w3, b3, _) = layers
-    c = w1.shape[1] - 3
-    pack = native.vnni_pairs if dtype == torch.bfloat16 else native.panels16
-    packed = (w1[:, :c].contiguous(), torch.zeros(w1.shape[0]) if b1 is None else b1.contiguous(),
-              w1[:, c:].t().contiguous(), pack(w2),
-              torch.zeros(w2.shape[0]) if b2 is None else b2.contiguous(), pack(w3), b3.contiguous())
-    mlp._fused_cache = (layers, dtype, packed)
-    return packed
-
-
-def fused_pointnet_eval(mlp: "MLP", x, pos, centres, nbr, rows):
-    """max over neighbours j of mlp([x_j, pos_j - c_i]) for the centres `rows`, in eval, in one
-    native pass per neighbourhood (tfn.native.pointnet_max, bf16 or float32 by the compute dtype):
-    x (B, N, C) or None, pos (B, N, 3), centres (M, 3) flat, nbr (M, K) flat indices into B * N
-    points, rows (R,) -> (R, C_out) in the compute dtype; None where it does not apply (not three
-    layers, sizes, no kernel)."""
-    c1, c2, c3 = mlp.channels[1:] if len(mlp.channels) == 4 else (0, 0, 0)
-    dtype = mlp.compute_dtype
-    if dtype == torch.bfloat16:
-        fits = not (c1 % 16 or c2 % 64 or c3 % 64)
-    elif dtype == torch.float32:
-        fits = not (c1 % 8 or c2 % 16 or c3 % 16)
-    else:
-        return None
-    if not fits or c1 == 0 or pos.device.type != "cpu" or not native.available("fused_inference"):
-        return None
-    w1x, b1, r1, w2, b2, w3, b3 = _fused_eval_weights(mlp, dtype)
-    b, n = pos.shape[:2]
-    p1 = b1.expand(b * n, c1) if x is None else nn.functional.linear(x.reshape(b * n, -1).float(), w1x, b1)
-    return native.pointnet_max(rows, nbr.contiguous(), pos.reshape(b * n, 3).float().contiguous(),
-                               centres.float().contiguous(), p1.contiguous(), r1, w2, b2, w3, b3,
-                               torch.get_num_threads())
-
-
 class PointNetConv(nn.Module):
     """PointNet layer: per centre i, max over neighbours j of local_nn([x_j, pos_j - pos_i]).
 
     forward(x (B, N, C) or None, pos (B, N, 3), centres (B, S, 3), nbr (B, S, K) into N,
     centre_valid (B, S)) -> (B, S, C_out).
+
+    The PyTorch path, where tfn.fused.pointnet_conv does not apply: the neighbour rows are gathered
+    (`_group`) and pushed through local_nn; in eval under no_grad in cache-sized blocks of
+    centres, in training with the last Linear and the max in one call
+    (tfn.fused.linear_max_over_neighbours, max(dim)'s gradient).
     """
 
     def __init__(self, local_nn: MLP):
@@ -354,22 +161,15 @@ class PointNetConv(nn.Module):
     SPLIT_FIRST_LAYER_MIN_FEATURES = 32
 
     # inference pushes blocks of neighbourhoods through the MLP whose widest activation has about
-    # this many elements (2 MB in bf16: it stays in the cache; exact, eval rows are independent).
-    # Measured at 2000 points / 64 neighbours: SA1 9.4 ms, SA2 7.6 ms per cloud, against 11.1 and
-    # 10.0 ms with 16k-row blocks and ~2x that unblocked.
+    # this many elements (2 MB in bf16: it stays in the cache; exact, eval rows are independent)
     INFERENCE_BLOCK_ELEMENTS = 1 << 20
 
     def forward(self, x, pos, centres, nbr, centre_valid):
+        out = fused.pointnet_conv(self, x, pos, centres, nbr, centre_valid)
+        if out is not None:
+            return out
         nn_ = self.local_nn
         dt = nn_.compute_dtype
-        inference = not nn_.training and not torch.is_grad_enabled()
-        if inference:
-            out = self._fused_inference(x, pos, centres, nbr, centre_valid)
-            if out is not None:
-                return out
-        elif pos.device.type == "cpu" and native.available("grouped_first_layer"):
-            # (inference without the fused kernel keeps the cache-sized blocks below)
-            return self._native_grouped(x, pos, centres, nbr, centre_valid)
         split = x is not None and x.shape[-1] >= self.SPLIT_FIRST_LAYER_MIN_FEATURES
         if split:
             c = x.shape[-1]
@@ -379,44 +179,17 @@ class PointNetConv(nn.Module):
         # max_k(W h_k + b) = max_k(W h_k) + b (exactly: rounding is monotonic), so the last bias is
         # added to the S maxima instead of the S * K rows
         bias = nn_.lins[-1].bias.to(dt)
-        if inference:
+        if not nn_.training and not torch.is_grad_enabled():
             return self._blocked_inference(feats, pos, centres, nbr, centre_valid, split, bias)
         grouped = self._group(feats, pos, centres, nbr, split)
         w_last = nn_.lins[-1].weight.to(dt)
         if not bool(centre_valid.all()):
             h = nn_(grouped[centre_valid], first_applied=split, skip_last=True)    # (M, K, C_hidden)
             out = h.new_zeros(centre_valid.shape + (w_last.shape[0],))
-            out[centre_valid] = linear_max_over_neighbours(h, w_last) + bias
+            out[centre_valid] = fused.linear_max_over_neighbours(h, w_last) + bias
             return out
         h = nn_(grouped, first_applied=split, skip_last=True)                      # (B, S, K, C_hidden)
-        return linear_max_over_neighbours(h.flatten(0, 1), w_last).unflatten(0, h.shape[:2]) + bias
-
-    def _native_grouped(self, x, pos, centres, nbr, centre_valid):
-        """The training (or grad-enabled) forward with the first layer from its per-point part
-        (_GroupedFirstLayer), the hidden layers, and the fused last Linear + max."""
-        nn_ = self.local_nn
-        dt = nn_.compute_dtype
-        b, n = pos.shape[:2]
-        s, k = nbr.shape[1:]
-        w1 = nn_.lins[0].weight
-        c = 0 if x is None else x.shape[-1]
-        if c:
-            p = nn.functional.linear(x.reshape(b * n, c).to(dt), w1[:, :c].to(dt)).float()
-        else:
-            p = w1.new_zeros(b * n, w1.shape[0])
-        if nn_.norms is None:                    # with BatchNorm the first bias cancels (MLP)
-            p = p + nn_.lins[0].bias.float()
-        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k).contiguous()
-        rows = centre_valid.reshape(-1).nonzero().squeeze(1)
-        z = _GroupedFirstLayer.apply(p, w1[:, c:].float(), pos.reshape(b * n, 3).float().contiguous(),
-                                     centres.reshape(b * s, 3).float().contiguous(), flat_nbr, rows, dt)
-        h = nn_(z, first_applied=True, skip_last=True)                           # (M, K, C_hidden)
-        y = linear_max_over_neighbours(h, nn_.lins[-1].weight.to(dt)) + nn_.lins[-1].bias.to(dt)
-        if len(rows) == b * s:
-            return y.reshape(b, s, -1)
-        out = y.new_zeros(b * s, y.shape[-1])
-        out[rows] = y
-        return out.reshape(b, s, -1)
+        return fused.linear_max_over_neighbours(h.flatten(0, 1), w_last).unflatten(0, h.shape[:2]) + bias
 
     def _group(self, feats, pos, centres, nbr, split):
         """-> (B, S, K, C) MLP input rows [x_j, pos_j - c_i] (with `split`: the first Linear's
@@ -430,22 +203,9 @@ class PointNetConv(nn.Module):
             return batched_gather(feats, nbr) + nn.functional.linear(rel, w_rel, b)
         return rel if feats is None else torch.cat([batched_gather(feats, nbr), rel], -1)
 
-    def _fused_inference(self, x, pos, centres, nbr, centre_valid):
-        """The eval forward in one native pass per neighbourhood, or None (see fused_pointnet_eval)."""
-        b, s, k = nbr.shape
-        n = pos.shape[1]
-        flat_nbr = (nbr + (torch.arange(b) * n)[:, None, None]).reshape(b * s, k)
-        rows = centre_valid.reshape(-1).nonzero().squeeze(1)
-        got = fused_pointnet_eval(self.local_nn, x, pos, centres.reshape(b * s, 3), flat_nbr, rows)
-        if got is None:
-            return None
-        if len(rows) == b * s:
-            return got.reshape(b, s, -1)
-        out = got.new_zeros(b * s, got.shape[-1])
-        out[rows] = got
-        return out.reshape(b, s, -1)
-
     def _blocked_inference(self, feats, pos, centres, nbr, centre_valid, split, bias):
+        """Eval under no_grad: the valid centres of the whole batch in blocks of about
+        INFERENCE_BLOCK_ELEMENTS activations, the max over each neighbourhood plus the last bias."""
         b, s, k = nbr.shape
         n = pos.shape[1]
         flat_nbr = (nbr + (torch.arange(b, device=nbr.device) * n)[:, None, None]).reshape(1, b * s, k)
@@ -494,15 +254,9 @@ class GlobalSAModule(nn.Module):
         self.nn = mlp
 
     def forward(self, x, pos, valid):
-        if not self.nn.training and not torch.is_grad_enabled():
-            # the whole cloud as one neighbourhood of a centre at the origin (rel = pos); padding
-            # rows repeat the cloud's first point, which leaves the max unchanged
-            b, n = valid.shape
-            counts = valid.sum(1)
-            nbr = torch.minimum(torch.arange(n)[None], counts[:, None] - 1) + (torch.arange(b) * n)[:, None]
-            got = fused_pointnet_eval(self.nn, x, pos, pos.new_zeros(b, 3), nbr, torch.arange(b))
-            if got is not None:
-                return got[:, None]
+        out = fused.global_sa(self.nn, x, pos, valid)
+        if out is not None:
+            return out
         h = self.nn(torch.cat([x, pos.to(x.dtype)], -1), valid)
         h = h.masked_fill(~valid[..., None], float("-inf"))
         return h.max(dim=1, keepdim=True).values

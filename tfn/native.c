@@ -48,14 +48,18 @@ static inline void sq_dists_range(const float *c, int64_t n, const float *p, int
     }
 }
 
-/* farthest point sampling from index 0: out[0..m) (ties: the lower index) */
-void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
+/* farthest point sampling from index `start`: out[0..m), m <= n distinct indices, each the point
+   farthest from those chosen (ties: the lower index); fluidsim.pointcloud.farthest_point_indices
+   is the same function in numpy. A chosen point's distance is set to -1, so it is never picked
+   again, even among duplicate points. */
+void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t start, int64_t *out) {
     float *c = soa(pos, n);
     float *dist = (float *)malloc(sizeof(float) * n), *d = (float *)malloc(sizeof(float) * n);
     for (int64_t i = 0; i < n; i++) dist[i] = INFINITY;
-    int64_t last = 0;
-    out[0] = 0;
+    int64_t last = start;
+    out[0] = start;
     for (int64_t s = 1; s < m; s++) {
+        dist[last] = -1.0f;
         float p[3] = {pos[3 * last], pos[3 * last + 1], pos[3 * last + 2]};
         float best = -1.0f;
         int64_t i = 0;
@@ -100,7 +104,7 @@ void tfn_fps(const float *pos, int64_t n, int64_t m, int64_t *out) {
 /* (threads section below) run fn over rows [0, m) split over up to `threads` threads */
 static int64_t run_rows(void *(*fn)(void *), const void *tmpl, size_t size, int64_t m, int64_t threads,
                         int64_t grain);
-#define KNN_GRAIN 128    /* queries per thread at least (a thread start costs ~20-50 us) */
+#define KNN_GRAIN 128    /* queries per thread at least (starting a thread costs more than a few queries) */
 
 typedef struct { float d; int64_t i; } cand_t;
 /* the total order of neighbours: distance, then the lower index */

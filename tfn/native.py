@@ -1,9 +1,9 @@
 """Native kernels of the learner (C, compiled on first use for this CPU, loaded with ctypes).
 
-- Sampling and neighbour search (`fps`, `knn`): the PyTorch versions in tfn.pointops are the
-  reference; these compute the same indices for one cloud at a time (float32 squared distances
-  summed x, y, z in order, no FMA contraction; ties broken by the lower index) in about a
-  millisecond instead of the ~100 ms of per-sample Python loops (the rollout latency).
+- Sampling and neighbour search (`fps`, `knn`), one cloud at a time: the same indices as their
+  references (fluidsim.pointcloud.farthest_point_indices for `fps`, tfn.pointops for `knn`):
+  float32 squared distances summed x, y, z in order, no FMA contraction, ties broken by the
+  lower index.
 - Max over neighbours and the fused last Linear + max of training (`max_over_k`,
   `linear_max`, `linear_max_backward`).
 - Training BatchNorm + ReLU (`bn_relu_forward/backward`) and the first Linear of a PointNet layer
@@ -20,9 +20,9 @@ PyTorch path); the others are plain C that the compiler vectorises for the CPU a
 kernels split rows over POSIX threads (torch's thread count); each output row or per-thread
 partial sum is computed in a fixed order, so results are deterministic for a thread count.
 
-Every kernel has a PyTorch path that computes the same function. Where the library cannot be
-built (no compiler), one warning says so and PyTorch runs; TFN_NATIVE=0 selects PyTorch without
-a warning. `disabled(...)` switches single kernel families off for a block (A/B timings, tests).
+Every kernel has a PyTorch path (for `fps`: fluidsim's numpy) that computes the same function.
+Where the library cannot be built (no compiler), one warning says so and those paths run;
+TFN_NATIVE=0 selects them without a warning. `disabled(...)` switches single kernel families off for a block (A/B timings, tests).
 """
 from __future__ import annotations
 
@@ -94,7 +94,7 @@ def _build() -> ctypes.CDLL | None:
 def _declare(lib) -> None:
     i64, f32 = ctypes.c_int64, ctypes.c_float
     ptr = ctypes.c_void_p
-    lib.tfn_fps.argtypes = [ptr, i64, i64, ptr]
+    lib.tfn_fps.argtypes = [ptr, i64, i64, i64, ptr]
     lib.tfn_knn.argtypes = [ptr, i64, ptr, i64, f32, i64, i64, i64, ptr, ptr]
     for name in ("tfn_max_k_f32", "tfn_max_k_bf16"):
         getattr(lib, name).argtypes = [ptr, i64, i64, i64, ptr, ptr]
@@ -150,11 +150,15 @@ def _c(a: np.ndarray, dtype) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=dtype)
 
 
-def fps(pos: np.ndarray, m: int) -> np.ndarray:
-    """pos (n, 3) float32 -> (m,) int64 farthest point sample starting at index 0."""
+def fps(pos: np.ndarray, m: int, start: int = 0) -> np.ndarray:
+    """pos (n, 3) float32 -> (m,) int64 farthest point sample from index `start`: the indices of
+    fluidsim.pointcloud.farthest_point_indices(pos, m, start) (0 < m <= n, distinct)."""
     pos = _c(pos, np.float32)
+    if pos.ndim != 2 or pos.shape[1] != 3 or not 0 < m <= len(pos) or not 0 <= start < len(pos):
+        raise ValueError(f"fps: needs (n, 3) points, 0 < m <= n and 0 <= start < n; got {pos.shape}, "
+                         f"m={m}, start={start}")
     out = np.empty(m, np.int64)
-    library().tfn_fps(pos.ctypes.data, len(pos), m, out.ctypes.data)
+    library().tfn_fps(pos.ctypes.data, len(pos), m, start, out.ctypes.data)
     return out
 
 

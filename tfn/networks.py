@@ -79,12 +79,14 @@ def collate_plans(plans: list[dict]) -> dict:
     return out
 
 
-def _check_inputs(pos, x, counts):
+def _check_inputs(pos, x, counts, in_features: int):
     """Validate shapes; -> pos, x with padding rows zeroed (padding may hold anything, even NaN)."""
     if pos.ndim != 3 or pos.shape[-1] != 3:
         raise ValueError(f"pos must be (B, N, 3), got {tuple(pos.shape)}")
     if x.ndim != 3 or x.shape[:2] != pos.shape[:2]:
         raise ValueError(f"x must be (B, N, C) with (B, N) = {tuple(pos.shape[:2])}, got {tuple(x.shape)}")
+    if x.shape[-1] != in_features:
+        raise ValueError(f"the network expects {in_features} input channels per point, got {x.shape[-1]}")
     if counts.shape != pos.shape[:1] or bool((counts < 1).any()) or bool((counts > pos.shape[1]).any()):
         raise ValueError(f"counts must be (B,) in [1, N={pos.shape[1]}], got {counts.tolist()}")
     if bool((counts < pos.shape[1]).any()):
@@ -134,7 +136,7 @@ class PointNet2Segmentation(_Encoder):
         self.in_features, self.out_channels = in_features, out_channels
 
     def forward(self, pos, x, counts, plan: dict | None = None) -> torch.Tensor:
-        pos, x = _check_inputs(pos, x, counts)
+        pos, x = _check_inputs(pos, x, counts, self.in_features)
         plan = self.plan(pos, counts) if plan is None else plan
         (v0, v1, v2), (x1, x2, x3) = self._encode(pos, x, counts, plan)
         h2 = self.fp3_module(x3, x2, v2)
@@ -155,7 +157,7 @@ class PointNet2Classification(_Encoder):
         self.in_features, self.out_channels = in_features, out_channels
 
     def forward(self, pos, x, counts, plan: dict | None = None) -> torch.Tensor:
-        pos, x = _check_inputs(pos, x, counts)
+        pos, x = _check_inputs(pos, x, counts, self.in_features)
         plan = self.plan(pos, counts) if plan is None else plan
         _, (_, _, x3) = self._encode(pos, x, counts, plan)
         return self.mlp(x3[:, 0]).float()

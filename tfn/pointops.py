@@ -8,13 +8,17 @@ cloud so a gather is always safe; their values must be ignored (use the returned
 Distances are computed in float32 from coordinate differences (not |a|^2 + |b|^2 - 2ab), so a cloud
 gets the same indices alone or in a batch. Positions are metres; radii are metres.
 
-- `farthest_point_sample`: ceil(ratio * n_b) indices per cloud, deterministic start at index 0.
-(Each has a C twin in tfn.native, used when it builds: same indices, ~20x faster per cloud.)
+- `farthest_point_sample`: ceil(ratio * n_b) indices per cloud, deterministic start at index 0,
+  by the rule of fluidsim.pointcloud.farthest_point_indices (its one definition).
 - `ball_query`: for each centre, the k nearest points within the radius, the nearest (the centre
   itself) first and the others in index order (a max over them does not depend on the order, and
   no sort is needed); empty slots repeat the nearest, which leaves a max aggregation unchanged.
 - `knn_weights`: k nearest source points per target and inverse squared distance weights
   (PointNet++ feature propagation); missing neighbours get weight 0.
+
+The sampling and the neighbour search run in tfn.native's C kernels where the library builds
+(the same indices, one cloud at a time); otherwise the sampling runs in fluidsim's numpy and the
+neighbour search in the PyTorch code below.
 """
 from __future__ import annotations
 
@@ -22,7 +26,10 @@ import math
 
 import torch
 
+from fluidsim.pointcloud import farthest_point_indices
+
 from . import native
+
 
 def _native_ok(t: torch.Tensor) -> bool:
     return t.device.type == "cpu" and native.available("pointops")
@@ -49,7 +56,7 @@ def batched_gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 def farthest_point_sample(pos: torch.Tensor, counts: torch.Tensor, ratio: float):
-    """Farthest point sampling per cloud.
+    """Farthest point sampling per cloud, from its first point (fluidsim.pointcloud's rule).
 
     Args: pos (B, N, 3); counts (B,); ratio in (0, 1].
     Returns: idx (B, S) int64 into N with S = max(ceil(ratio * counts)), and the per-cloud sample
@@ -57,35 +64,16 @@ def farthest_point_sample(pos: torch.Tensor, counts: torch.Tensor, ratio: float)
     """
     if not 0 < ratio <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    b, n, _ = pos.shape
+    b = pos.shape[0]
     s_counts = sample_counts(counts, ratio)
-    s_max = int(s_counts.max())
-    if _native_ok(pos):
-        idx = torch.zeros(b, s_max, dtype=torch.long)
-        for i in range(b):
-            sel = torch.from_numpy(native.fps(pos[i, :int(counts[i])].float().numpy(), int(s_counts[i])))
-            idx[i] = sel[0]
-            idx[i, :len(sel)] = sel
-        return idx, s_counts
-    valid = valid_mask(counts, n)
-    pos = pos.float().masked_fill(~valid[..., None], 0.0)    # padding may hold anything, even NaN
-    # padding keeps distance -1 so argmax never picks it
-    dist = torch.where(valid, torch.full((b, n), float("inf"), device=pos.device),
-                       torch.full((b, n), -1.0, device=pos.device))
-    idx = torch.zeros(b, s_max, dtype=torch.long, device=pos.device)
-    rows = torch.arange(b, device=pos.device)
-    last = torch.zeros(b, dtype=torch.long, device=pos.device)
-    diff = torch.empty_like(pos)
-    d = torch.empty(b, n, device=pos.device)
-    for s in range(1, s_max):
-        torch.sub(pos, pos[rows, last][:, None, :], out=diff)
-        torch.sum(diff.mul_(diff), -1, out=d)
-        torch.minimum(dist, d, out=dist)
-        last = dist.argmax(1)
-        idx[:, s] = last
-    past = torch.arange(s_max, device=pos.device)[None] >= s_counts[:, None]
-    idx = torch.where(past, idx[:, :1], idx)
-    return idx, s_counts
+    sample = native.fps if _native_ok(pos) else farthest_point_indices
+    idx = torch.zeros(b, int(s_counts.max()), dtype=torch.long)
+    for i in range(b):
+        pts = pos[i, :int(counts[i])].detach().float().cpu().numpy()
+        sel = torch.from_numpy(sample(pts, int(s_counts[i]), 0))
+        idx[i] = sel[0]
+        idx[i, :len(sel)] = sel
+    return idx.to(pos.device), s_counts
 
 
 def _pair_sqdist(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -172,8 +160,8 @@ def interpolate(x_src: torch.Tensor, idx: torch.Tensor, weights: torch.Tensor) -
     """x_src (B, S, C), idx/weights (B, N, k) -> (B, N, C) weighted sums of neighbour features.
 
     One fused gather-and-weighted-sum (embedding_bag with per-sample weights, in x_src's dtype)
-    instead of a (B, N, k, C) gather, a product and a sum over k: measured ~10x faster forward and
-    ~2x backward here at batch 1 and up to 80x forward at batch 24 (bf16, 2000 points)."""
+    instead of a (B, N, k, C) gather, a product and a sum over k, which materialises the gathered
+    neighbour features."""
     b, s, c = x_src.shape
     n, k = idx.shape[1:]
     flat = (idx.long() + (torch.arange(b, device=idx.device) * s)[:, None, None]).reshape(b * n, k)

@@ -12,7 +12,7 @@ pivot, world frame, [dx, dy, dz, rx, ry, rz] (metres, radians); `act` returns th
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -121,7 +121,7 @@ class Policy(nn.Module):
     def _evaluating(self):
         """Eval mode (dropout off, BatchNorm running stats) for the block, then the mode it had."""
         was_training = self.training
-        if not was_training:   # already evaluating: walking the module tree twice costs ~0.5 ms
+        if not was_training:   # already evaluating: spare act() two walks of the module tree
             yield
             return
         self.eval()
