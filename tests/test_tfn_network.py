@@ -535,6 +535,56 @@ def test_fused_batch_norm_relu_matches_pytorch(dtype):
         assert float((ours - ref).abs().max()) <= tol * scale, name
 
 
+@pytest.mark.parametrize("k, cout", [(13, 32), (64, 16)])
+def test_fused_batch_norm_relu_linear_max_matches_pytorch(k, cout):
+    """The last hidden BatchNorm + ReLU inside the fused last Linear + max (training, float32)
+    against batch_norm, relu, linear and max(dim) in PyTorch: the output, the gradients of z,
+    gamma, beta and w, and the running statistics, to 1e-5 of each one's scale (float32
+    summation order). K = 13 leaves a partial register tile; the neighbourhoods split over three
+    threads; a channel whose pre-activations are all negative checks the ReLU mask."""
+    from tfn import fused, native
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    g = torch.Generator().manual_seed(6)
+    m, c = 701, 24
+    z = torch.randn(m, k, c, generator=g) * 2 + 0.5
+    w = torch.randn(cout, c, generator=g)
+    gy = torch.randn(m, cout, generator=g)
+    results = []
+    for use in (True, False):
+        bn = torch.nn.BatchNorm1d(c)
+        bn.weight.data = torch.rand(c, generator=torch.Generator().manual_seed(1)) + 0.5
+        bn.bias.data = torch.rand(c, generator=torch.Generator().manual_seed(2)) - 0.5
+        bn.bias.data[3] = -50.0                       # channel 3 never passes the ReLU
+        zz, ww = z.clone().requires_grad_(), w.clone().requires_grad_()
+        threads = torch.get_num_threads()
+        torch.set_num_threads(3)
+        try:
+            if use:
+                y = fused.bn_relu_linear_max(zz, bn, ww)
+                assert y is not None
+            else:
+                h = torch.relu(torch.nn.functional.batch_norm(zz.reshape(-1, c), bn.running_mean, bn.running_var,
+                                                              bn.weight, bn.bias, True, bn.momentum, bn.eps))
+                y = (h.reshape(m, k, c) @ ww.t()).max(dim=1).values
+            y.backward(gy)
+        finally:
+            torch.set_num_threads(threads)
+        results.append([t.detach() for t in (y, zz.grad, bn.weight.grad, bn.bias.grad, ww.grad,
+                                              bn.running_mean, bn.running_var)])
+    names = ("y", "dz", "dgamma", "dbeta", "dw", "running_mean", "running_var")
+    for name, ours, ref in zip(names, *results):
+        assert float((ours - ref).abs().max()) <= 1e-5 * float(ref.abs().max()), name
+    assert float(results[0][1][..., 3].abs().max()) == 0.0          # no gradient through a dead ReLU
+
+
+def test_fused_batch_norm_relu_linear_max_declines_what_it_does_not_cover():
+    from tfn import fused
+    bn = torch.nn.BatchNorm1d(8)
+    assert fused.bn_relu_linear_max(torch.randn(4, 5, 8), bn, torch.randn(20, 8)) is None      # C_out % 16
+    assert fused.bn_relu_linear_max(torch.randn(4, 5, 8).double(), bn, torch.randn(16, 8).double()) is None
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_native_grouped_first_layer_matches_gather_and_matmul(dtype):
     """z = p[j] + r (pos_j - c_i) on the neighbour rows of some centres (natively, rows split over

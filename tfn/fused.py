@@ -12,6 +12,8 @@ not built), and the module then runs its PyTorch code:
 - `linear_max_over_neighbours`, `max_over_neighbours`: max over K of a (linear) layer, with a
   backward that never materialises the (M, K, C) mask products.
 - `batch_norm_relu_train`: training BatchNorm + ReLU in two passes each way.
+- `bn_relu_linear_max`: the last hidden BatchNorm + ReLU of a training PointNet layer inside its
+  fused last Linear + max (float32), forward and backward.
 - `dropout`: training dropout from torch.rand.
 
 Shapes follow tfn.modules: B clouds, N points, S centres, K neighbours, C channels; positions in
@@ -114,6 +116,49 @@ def linear_max_over_neighbours(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor
     return max_over_neighbours(nn.functional.linear(x, w))
 
 
+class _BatchNormReLULinearMax(torch.autograd.Function):
+    """max over K of relu(batch_norm(z)) @ w.T in training mode, z (M, K, C_in) float32 (batch
+    statistics over its M * K rows), w (C_out, C_in): the BatchNorm + ReLU is formed per
+    neighbourhood inside the fused last Linear + max and never stored, and the backward goes from
+    the (M, C_out) gradient straight to dL/dz (tfn.native.bn_relu_linear_max_backward), so the
+    (M, K, C_in) activation and its gradient never reach memory. The same function and gradients
+    as batch_norm_relu_train then linear_max_over_neighbours, up to float rounding. Returns (y,
+    batch mean, biased batch variance); the caller updates the running statistics."""
+
+    @staticmethod
+    def forward(ctx, z, weight, bias, w, eps):
+        threads = torch.get_num_threads()
+        m, k, c = z.shape
+        _, mean, var, a, b = native.bn_relu_forward(z.view(m * k, c), weight, bias, eps, threads, apply=False)
+        y, arg = native.linear_max(z, native.panels16(w), threads, a, b)
+        ctx.save_for_backward(z, weight, w, arg, mean.float(), (var + eps).rsqrt().float(), a, b)
+        ctx.threads = threads
+        ctx.mark_non_differentiable(mean, var)
+        return y, mean, var
+
+    @staticmethod
+    def backward(ctx, grad, _grad_mean, _grad_var):
+        z, weight, w, arg, mean, invstd, a, b = ctx.saved_tensors
+        dz, dgamma, dbeta, dw = native.bn_relu_linear_max_backward(
+            grad.float(), arg, z, w.float(), weight.float(), mean, invstd, a, b, ctx.threads)
+        return dz, dgamma.to(weight.dtype), dbeta.to(weight.dtype), dw.to(w.dtype), None
+
+
+def bn_relu_linear_max(z: torch.Tensor, bn: nn.BatchNorm1d, w: torch.Tensor) -> torch.Tensor | None:
+    """Training (M, K, C_in), BatchNorm1d(C_in), (C_out, C_in) -> (M, C_out): max over K of
+    relu(bn(z)) @ w.T, updating bn's running statistics; None where the fused kernels do not apply
+    (not float32 on the CPU, C_out not a multiple of 16, K outside 1..255, a kernel family off)."""
+    m, k, c = z.shape
+    if not (z.device.type == "cpu" and z.dtype == torch.float32 and w.dtype == torch.float32
+            and w.shape[0] % 16 == 0 and 1 <= k <= 255 and m * k > 1 and _fusable_norm(bn)
+            and native.available("linear_max")):
+        return None
+    y, mean, var = _BatchNormReLULinearMax.apply(z.contiguous(), bn.weight, bn.bias, w, bn.eps)
+    _update_running_stats(bn, mean, var, m * k)
+    bn.num_batches_tracked.add_(1)
+    return y
+
+
 # --- training BatchNorm + ReLU, dropout -------------------------------------------------------
 class _BatchNormReLU(torch.autograd.Function):
     """relu(batch_norm(z)) in training mode (batch statistics), z (M, C), fused in tfn.native: the
@@ -142,19 +187,28 @@ def batch_norm_relu_train(x: torch.Tensor, bn: nn.BatchNorm1d) -> torch.Tensor:
     """relu(bn(x)) for x (M, C) in training mode, updating bn's running statistics (momentum) as
     nn.BatchNorm1d does; natively fused where it applies, else the two PyTorch ops."""
     fused = (x.device.type == "cpu" and x.ndim == 2 and x.is_contiguous() and x.shape[0] > 1
-             and x.dtype in (torch.float32, torch.bfloat16) and bn.affine and bn.track_running_stats
-             and bn.momentum is not None and native.available("bn_relu"))
+             and x.dtype in (torch.float32, torch.bfloat16) and _fusable_norm(bn))
     if not fused:
         x = nn.functional.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, True,
                                      bn.momentum, bn.eps)
         return torch.relu_(x)
     y, mean, var = _BatchNormReLU.apply(x, bn.weight, bn.bias, bn.eps)
-    m = x.shape[0]
+    _update_running_stats(bn, mean, var, x.shape[0])
+    return y
+
+
+def _fusable_norm(bn) -> bool:
+    return (isinstance(bn, nn.BatchNorm1d) and bn.affine and bn.track_running_stats and bn.momentum is not None
+            and native.available("bn_relu"))
+
+
+def _update_running_stats(bn: nn.BatchNorm1d, mean, var, rows: int) -> None:
+    """bn's running statistics after a training batch of `rows` rows with batch `mean` and biased
+    `var`, as nn.BatchNorm1d updates them (momentum; the unbiased variance)."""
     with torch.no_grad():
         bn.running_mean.mul_(1 - bn.momentum).add_(mean.to(bn.running_mean.dtype), alpha=bn.momentum)
-        bn.running_var.mul_(1 - bn.momentum).add_((var * (m / (m - 1))).to(bn.running_var.dtype),
+        bn.running_var.mul_(1 - bn.momentum).add_((var * (rows / (rows - 1))).to(bn.running_var.dtype),
                                                   alpha=bn.momentum)
-    return y
 
 
 def dropout(x: torch.Tensor, p: float) -> torch.Tensor:
@@ -222,9 +276,18 @@ def _pointnet_conv_train(mlp, x, pos, centres, nbr, centre_valid):
     z = _GroupedFirstLayer.apply(p, w1[:, c:].float(), pos.reshape(b * n, 3).float().contiguous(),
                                  centres.reshape(b * s, 3).float().contiguous(),
                                  _flat_neighbours(nbr, n).contiguous(), rows, dt)
-    h = mlp(z, first_applied=True, skip_last=True)                            # (M, K, C_hidden)
-    y = linear_max_over_neighbours(h, mlp.lins[-1].weight.to(dt)) + mlp.lins[-1].bias.to(dt)
-    return _scatter_rows(y, rows, b, s)
+    w_last, y = mlp.lins[-1].weight.to(dt), None
+    if mlp.training and mlp.norms is not None and mlp.dropout == 0 and len(mlp.lins) > 1:
+        # the last hidden BatchNorm + ReLU (batch statistics) fused with the last Linear + max
+        zl = mlp(z, first_applied=True, skip_last=True, before_last_norm=True)   # (M, K, C_hidden)
+        y = bn_relu_linear_max(zl, mlp.norms[-1], w_last)
+        if y is None:
+            h = batch_norm_relu_train(zl.reshape(-1, zl.shape[-1]), mlp.norms[-1]).reshape(zl.shape)
+            mlp.norms[-1].num_batches_tracked.add_(1)
+            y = linear_max_over_neighbours(h, w_last)
+    else:
+        y = linear_max_over_neighbours(mlp(z, first_applied=True, skip_last=True), w_last)  # (M, C_out)
+    return _scatter_rows(y + mlp.lins[-1].bias.to(dt), rows, b, s)
 
 
 # --- PointNet layer: eval in one pass per neighbourhood ---------------------------------------

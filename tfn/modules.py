@@ -89,7 +89,8 @@ class MLP(nn.Module):
         return layers
 
     def _rows(self, x: torch.Tensor, first_applied: bool = False, last_bias: bool = True,
-              skip_last: bool = False, first_normalized: bool = False) -> torch.Tensor:
+              skip_last: bool = False, first_normalized: bool = False,
+              before_last_norm: bool = False) -> torch.Tensor:
         x = x.to(self.compute_dtype)
         layers = self._layers(first_applied and not first_normalized, last_bias)
         last = len(layers) - 1
@@ -98,7 +99,7 @@ class MLP(nn.Module):
                 break
             if i > 0 or not (first_applied or first_normalized):
                 x = nn.functional.linear(x, weight, bias)
-            if i == last:
+            if i == last or (before_last_norm and i == last - 1):
                 break
             if bn is not None and self.training:
                 x = fused.batch_norm_relu_train(x, bn)
@@ -115,22 +116,27 @@ class MLP(nn.Module):
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None,
                 first_applied: bool = False, last_bias: bool = True, skip_last: bool = False,
-                first_normalized: bool = False) -> torch.Tensor:
+                first_normalized: bool = False, before_last_norm: bool = False) -> torch.Tensor:
         """`first_applied`: x is already the first Linear's output (see PointNetConv);
         `first_normalized` (eval only): x is already the first layer's output with its BatchNorm
         applied, as the folded weights of `eval_layers` give it (see FPModule);
         `last_bias=False`: the last Linear's bias is left for the caller to add;
-        `skip_last`: return the last Linear's input (the caller applies that Linear)."""
+        `skip_last`: return the last Linear's input (the caller applies that Linear);
+        `before_last_norm` (with skip_last): return it before the last hidden layer's BatchNorm +
+        ReLU (the caller applies them with the last Linear: tfn.fused)."""
         if first_normalized and self.training:
             raise ValueError("first_normalized needs eval mode (BatchNorm with running statistics)")
+        if before_last_norm and not (skip_last and self.norms is not None):
+            raise ValueError("before_last_norm needs skip_last and BatchNorm layers")
         want = self.channels[1] if (first_applied or first_normalized) else self.channels[0]
         if x.shape[-1] != want:
             raise ValueError(f"{self!r} expects {want} input channels, got {x.shape[-1]}")
         width = self.channels[-2] if skip_last else self.channels[-1]
         if valid is None or bool(valid.all()):
-            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias, skip_last, first_normalized)
+            out = self._rows(x.reshape(-1, x.shape[-1]), first_applied, last_bias, skip_last, first_normalized,
+                             before_last_norm)
             return out.reshape(x.shape[:-1] + (width,))
-        rows = self._rows(x[valid], first_applied, last_bias, skip_last, first_normalized)
+        rows = self._rows(x[valid], first_applied, last_bias, skip_last, first_normalized, before_last_norm)
         out = rows.new_zeros(x.shape[:-1] + (width,))
         out[valid] = rows
         return out

@@ -484,8 +484,8 @@ static void *bn_grad_apply_##SUF(void *arg) { /* dz = scale (g - mean g - xhat m
 BN_PASSES(f32, float, f32_load, f32_store)
 BN_PASSES(bf16, uint16_t, bf16_load, bf16_store_rne)
 
-/* forward: z (m, c) -> y (m, c); mean, var (biased) (c) double, with a, b (c) float for the
-   backward. gamma, beta float32. */
+/* forward: z (m, c) -> y (m, c) (y NULL: the statistics only); mean, var (biased) (c) double,
+   with a, b (c) float for the backward. gamma, beta float32. */
 void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, const float *gamma,
                          const float *beta, double eps, int64_t threads, void *y, double *mean,
                          double *var, float *a, float *b) {
@@ -506,7 +506,7 @@ void tfn_bn_relu_forward(const void *z, int64_t m, int64_t c, int64_t bf16, cons
         a[j] = (float)(gamma[j] * is);
         b[j] = (float)(beta[j] - mean[j] * gamma[j] * is);
     }
-    run_rows(bf16 ? bn_apply_bf16 : bn_apply_f32, &t, sizeof t, m, threads, 1024);
+    if (y) run_rows(bf16 ? bn_apply_bf16 : bn_apply_f32, &t, sizeof t, m, threads, 1024);
     free(shift); free(s);
 }
 
@@ -934,7 +934,10 @@ int64_t tfn_pointnet_max_f32(const int64_t *rows, int64_t s, const int64_t *nbr,
     return 1;
 }
 
-typedef struct { const float *x, *w; int64_t lo, hi, k, cin, cout; float *y; uint8_t *arg; } lmf_job;
+typedef struct {
+    const float *x, *w; int64_t lo, hi, k, cin, cout; float *y; uint8_t *arg;
+    const float *a, *b;                    /* or NULL: the rows are relu(x a + b) (BatchNorm + ReLU) */
+} lmf_job;
 
 static void *lmf_run(void *p) {
     lmf_job *J = (lmf_job *)p;
@@ -942,11 +945,20 @@ static void *lmf_run(void *p) {
     float *pad = (float *)malloc(sizeof(float) * kp * cin);
     for (int64_t i = J->lo; i < J->hi; i++) {
         const float *xi = J->x + i * k * cin;
-        if (kp != k) {                  /* pad to whole tiles with copies of the last row */
+        if (J->a) {                     /* the rows through BatchNorm + ReLU, as bn_apply_f32 */
+            const float *a = J->a, *b = J->b;
+            for (int64_t r = 0; r < k; r++)
+                for (int64_t j = 0; j < cin; j++) {
+                    float h = xi[r * cin + j] * a[j] + b[j];
+                    pad[r * cin + j] = h <= 0.0f ? 0.0f : h;
+                }
+            xi = pad;
+        } else if (kp != k) {
             memcpy(pad, xi, sizeof(float) * k * cin);
-            for (int64_t r = k; r < kp; r++) memcpy(pad + r * cin, xi + (k - 1) * cin, sizeof(float) * cin);
             xi = pad;
         }
+        if (xi == pad)                  /* pad to whole tiles with copies of the last row */
+            for (int64_t r = k; r < kp; r++) memcpy(pad + r * cin, pad + (k - 1) * cin, sizeof(float) * cin);
         for (int64_t q0 = 0; q0 < cout; q0 += 16) {
             v8f best[2] = {v8_set1(-INFINITY), v8_set1(-INFINITY)};
             v8i arg[2] = {{0}, {0}};
@@ -975,17 +987,137 @@ static void *lmf_run(void *p) {
 }
 
 /* y (m, cout) = max over k of x w^T, x (m, k, cin) float32, w panels [cout / 16][cin][16], with
-   the argmax (uint8): float32 in registers, never the (m, k, cout) product. Returns 0 where the
-   sizes do not fit (cout % 16, k in 1..255). Rows are split over threads. */
+   the argmax (uint8): float32 in registers, never the (m, k, cout) product. With a, b (cin) the
+   rows are relu(x a + b) instead (a training BatchNorm + ReLU, formed per neighbourhood and never
+   stored); NULL: x itself. Returns 0 where the sizes do not fit (cout % 16, k in 1..255). Rows
+   are split over threads. */
 int64_t tfn_linear_max_f32(const float *x, int64_t m, int64_t k, int64_t cin, const float *w,
-                           int64_t cout, int64_t threads, float *y, uint8_t *arg) {
+                           int64_t cout, const float *a, const float *b, int64_t threads, float *y, uint8_t *arg) {
     if (cout % 16 || k < 1 || k > 255) return 0;
     int64_t n = thread_count(threads, m, 1);
     lmf_job jobs[MAX_THREADS];
     for (int64_t t = 0; t < n; t++) {
-        lmf_job j = {x, w, m * t / n, m * (t + 1) / n, k, cin, cout, y, arg};
+        lmf_job j = {x, w, m * t / n, m * (t + 1) / n, k, cin, cout, y, arg, a, b};
         jobs[t] = j;
     }
     run_jobs(lmf_run, jobs, sizeof(lmf_job), n);
     return 1;
+}
+
+/* ---- Training: BatchNorm + ReLU fused into the last Linear + max (float32). The forward forms
+   h = relu(z a + b) per neighbourhood in a cache-sized buffer (tfn_linear_max_f32 with a, b), so
+   h is never stored; this backward goes from g = dL/dy (m, cout) and the argmax straight to
+   dL/dz: per neighbourhood i, dh[q, :] = sum over channels c with arg[i, c] = q of g[i, c] w[c, :]
+   (in the cache), and the BatchNorm + ReLU backward of dh through z in two passes: pass 1 sums
+   gg = dh where z a + b > 0 and gg xhat per channel (and dw[c, :] += g[i, c] h[arg, :]); pass 2
+   forms dh again and writes dz = scale (gg - mean(gg) - xhat mean(gg xhat)). Memory: z read
+   twice and dz written once, instead of h read, dh written, then dh and z read twice each.
+   Sums: float32 per neighbourhood, double across, per thread combined in thread order
+   (deterministic for a thread count). */
+typedef struct {
+    int64_t lo, hi, part;                  /* job_rows: neighbourhoods */
+    const float *g, *z, *w, *a, *b, *mean, *invstd, *scale, *mg, *mgx;
+    const uint8_t *arg;
+    int64_t k, cin, cout;
+    double *partial;                       /* pass 1: this thread's sums at 2 cin part */
+    float *dw;                             /* pass 1: this thread's dw at cout cin part */
+    float *dz;                             /* pass 2 */
+} lmb_job;
+
+/* acc (k, cin) = dL/dh of neighbourhood i; with dw: dw += g[i, c] h[arg[i, c], :] */
+static void lmb_dh(const lmb_job *J, int64_t i, float *acc, float *dw) {
+    int64_t k = J->k, cin = J->cin, cout = J->cout;
+    memset(acc, 0, sizeof(float) * k * cin);
+    for (int64_t c = 0; c < cout; c++) {
+        float gv = J->g[i * cout + c];
+        if (gv == 0.0f) continue;
+        int64_t q = J->arg[i * cout + c];
+        float *aq = acc + q * cin;
+        const float *wc = J->w + c * cin;
+        for (int64_t j = 0; j < cin; j++) aq[j] += gv * wc[j];
+        if (dw) {
+            const float *zq = J->z + (i * k + q) * cin;
+            float *dwc = dw + c * cin;
+            for (int64_t j = 0; j < cin; j++) {
+                float h = zq[j] * J->a[j] + J->b[j];
+                dwc[j] += gv * (h <= 0.0f ? 0.0f : h);
+            }
+        }
+    }
+}
+
+static void *lmb_sums(void *arg) {
+    lmb_job *J = (lmb_job *)arg;
+    int64_t k = J->k, cin = J->cin;
+    const float *a = J->a, *b = J->b, *mu = J->mean, *is = J->invstd;
+    double *s1 = J->partial + 2 * J->part * cin, *s2 = s1 + cin;
+    float *dw = J->dw + J->part * J->cout * cin;
+    float *acc = (float *)malloc(sizeof(float) * k * cin);
+    float *f1 = (float *)malloc(sizeof(float) * cin), *f2 = (float *)malloc(sizeof(float) * cin);
+    for (int64_t j = 0; j < cin; j++) { s1[j] = 0.0; s2[j] = 0.0; }
+    memset(dw, 0, sizeof(float) * J->cout * cin);
+    for (int64_t i = J->lo; i < J->hi; i++) {
+        lmb_dh(J, i, acc, dw);
+        const float *zi = J->z + i * k * cin;
+        for (int64_t j = 0; j < cin; j++) { f1[j] = 0.0f; f2[j] = 0.0f; }
+        for (int64_t q = 0; q < k; q++)
+            for (int64_t j = 0; j < cin; j++) {
+                float zz = zi[q * cin + j];
+                float g = zz * a[j] + b[j] > 0.0f ? acc[q * cin + j] : 0.0f;
+                f1[j] += g;
+                f2[j] += g * ((zz - mu[j]) * is[j]);
+            }
+        for (int64_t j = 0; j < cin; j++) { s1[j] += f1[j]; s2[j] += f2[j]; }
+    }
+    free(acc); free(f1); free(f2);
+    return NULL;
+}
+
+static void *lmb_apply(void *arg) {
+    lmb_job *J = (lmb_job *)arg;
+    int64_t k = J->k, cin = J->cin;
+    const float *a = J->a, *b = J->b, *mu = J->mean, *is = J->invstd, *sc = J->scale, *mg = J->mg, *mgx = J->mgx;
+    float *acc = (float *)malloc(sizeof(float) * k * cin);
+    for (int64_t i = J->lo; i < J->hi; i++) {
+        lmb_dh(J, i, acc, NULL);
+        const float *zi = J->z + i * k * cin;
+        float *di = J->dz + i * k * cin;
+        for (int64_t q = 0; q < k; q++)
+            for (int64_t j = 0; j < cin; j++) {
+                float zz = zi[q * cin + j];
+                float g = zz * a[j] + b[j] > 0.0f ? acc[q * cin + j] : 0.0f;
+                di[q * cin + j] = sc[j] * (g - mg[j] - ((zz - mu[j]) * is[j]) * mgx[j]);
+            }
+    }
+    free(acc);
+    return NULL;
+}
+
+/* g (m, cout), arg (m, cout) uint8, z (m, k, cin), w (cout, cin) row-major, gamma, mean, invstd,
+   a, b (cin) float32 -> dz (m, k, cin) float32, dgamma, dbeta (cin) double, dw (cout, cin) float32 */
+void tfn_bn_relu_linear_max_backward_f32(const float *g, const uint8_t *arg, const float *z, const float *w,
+                                         int64_t m, int64_t k, int64_t cin, int64_t cout, const float *gamma,
+                                         const float *mean, const float *invstd, const float *a, const float *b,
+                                         int64_t threads, float *dz, double *dgamma, double *dbeta, float *dw) {
+    double *s = (double *)malloc(sizeof(double) * 2 * cin * MAX_THREADS);
+    float *dwp = (float *)malloc(sizeof(float) * cout * cin * MAX_THREADS);
+    float *scale = (float *)malloc(sizeof(float) * cin), *mg = (float *)malloc(sizeof(float) * cin);
+    float *mgx = (float *)malloc(sizeof(float) * cin);
+    lmb_job t = {0, 0, 0, g, z, w, a, b, mean, invstd, scale, mg, mgx, arg, k, cin, cout, s, dwp, dz};
+    int64_t used = run_rows(lmb_sums, &t, sizeof t, m, threads, 16);
+    double rows = (double)(m * k);
+    for (int64_t j = 0; j < cin; j++) {
+        double s1 = 0.0, s2 = 0.0;
+        for (int64_t p = 0; p < used; p++) { s1 += s[2 * p * cin + j]; s2 += s[(2 * p + 1) * cin + j]; }
+        dbeta[j] = s1; dgamma[j] = s2;
+        mg[j] = (float)(s1 / rows); mgx[j] = (float)(s2 / rows);
+        scale[j] = gamma[j] * invstd[j];
+    }
+    for (int64_t e = 0; e < cout * cin; e++) {
+        float v = 0.0f;
+        for (int64_t p = 0; p < used; p++) v += dwp[p * cout * cin + e];
+        dw[e] = v;
+    }
+    run_rows(lmb_apply, &t, sizeof t, m, threads, 16);
+    free(s); free(dwp); free(scale); free(mg); free(mgx);
 }

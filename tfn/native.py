@@ -106,13 +106,14 @@ def _declare(lib) -> None:
     lib.tfn_linear_max_bf16.restype = i64
     lib.tfn_pointnet_max_f32.argtypes = [ptr, i64, ptr, i64] + [ptr] * 8 + [i64] * 4 + [ptr]
     lib.tfn_pointnet_max_f32.restype = i64
-    lib.tfn_linear_max_f32.argtypes = [ptr, i64, i64, i64, ptr, i64, i64, ptr, ptr]
+    lib.tfn_linear_max_f32.argtypes = [ptr, i64, i64, i64, ptr, i64, ptr, ptr, i64, ptr, ptr]
     lib.tfn_linear_max_f32.restype = i64
     lib.tfn_grouped_affine.argtypes = [ptr] * 6 + [i64] * 5 + [ptr]
     lib.tfn_grouped_affine_backward.argtypes = [ptr] * 5 + [i64] * 6 + [ptr, ptr]
     f64 = ctypes.c_double
     lib.tfn_bn_relu_forward.argtypes = [ptr, i64, i64, i64, ptr, ptr, f64, i64, ptr, ptr, ptr, ptr, ptr]
     lib.tfn_bn_relu_backward.argtypes = [ptr, ptr, i64, i64, i64, ptr, ptr, ptr, ptr, ptr, i64, ptr, ptr, ptr]
+    lib.tfn_bn_relu_linear_max_backward_f32.argtypes = [ptr] * 4 + [i64] * 4 + [ptr] * 5 + [i64] + [ptr] * 4
 
 
 def library():
@@ -244,11 +245,12 @@ def vnni_pairs(w):
         .permute(0, 2, 1).contiguous()
 
 
-def linear_max(x, w_packed, threads: int):
+def linear_max(x, w_packed, threads: int, a=None, b=None):
     """max over K of x @ w.T with the argmax, in registers: x (M, K, Cin) contiguous CPU, bfloat16
     with w_packed = vnni_pairs(w) (the AVX512-BF16 kernel) or float32 with w_packed = panels16(w)
     -> (y (M, Cout) in x's dtype, arg (M, Cout) uint8), or None where this build or these sizes
-    have no kernel."""
+    have no kernel. float32 only: with a, b (Cin,) float32 the rows are relu(x a + b) (a training
+    BatchNorm + ReLU, as bn_relu_forward applies it), formed per neighbourhood, never stored."""
     import torch
 
     m, k, cin = x.shape
@@ -258,11 +260,46 @@ def linear_max(x, w_packed, threads: int):
     if (x.dtype not in (torch.bfloat16, torch.float32) or w_packed.dtype != x.dtype or not x.is_contiguous()
             or w_packed.shape != layout):
         raise ValueError(f"linear_max: bad input {x.dtype} {tuple(x.shape)}, {w_packed.dtype} {tuple(w_packed.shape)}")
+    if (a is None) != (b is None) or (a is not None and (bf16 or any(
+            t.dtype != torch.float32 or t.shape != (cin,) or not t.is_contiguous() for t in (a, b)))):
+        raise ValueError("linear_max: a and b must both be contiguous float32 (Cin,) tensors, float32 x only")
     y = torch.empty((m, cout), dtype=x.dtype)
     arg = torch.empty((m, cout), dtype=torch.uint8)
-    kernel = library().tfn_linear_max_bf16 if bf16 else library().tfn_linear_max_f32
-    done = kernel(x.data_ptr(), m, k, cin, w_packed.data_ptr(), cout, int(threads), y.data_ptr(), arg.data_ptr())
+    if bf16:
+        done = library().tfn_linear_max_bf16(x.data_ptr(), m, k, cin, w_packed.data_ptr(), cout, int(threads),
+                                             y.data_ptr(), arg.data_ptr())
+    else:
+        done = library().tfn_linear_max_f32(x.data_ptr(), m, k, cin, w_packed.data_ptr(), cout,
+                                            None if a is None else a.data_ptr(), None if b is None else b.data_ptr(),
+                                            int(threads), y.data_ptr(), arg.data_ptr())
     return (y, arg) if done else None
+
+
+def bn_relu_linear_max_backward(grad, arg, z, w, gamma, mean, invstd, a, b, threads: int):
+    """The backward of y = max over K of relu(batch_norm(z)) @ w.T (training statistics; the
+    forward is bn_relu_forward(..., apply=False) then linear_max(z, panels16(w), a=a, b=b)):
+    grad (M, Cout), arg (M, Cout) uint8, z (M, K, Cin), w (Cout, Cin), gamma, mean, invstd, a, b
+    (Cin,), all float32 contiguous CPU -> (dz (M, K, Cin), dgamma (Cin,) and dbeta (Cin,) float64,
+    dw (Cout, Cin) float32). dL/dh never leaves the cache: z is read twice and dz written once."""
+    import torch
+
+    m, k, cin = z.shape
+    cout = w.shape[0]
+    tensors = (grad, z, w, gamma, mean, invstd, a, b)
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in tensors) or arg.dtype != torch.uint8 \
+            or grad.shape != (m, cout) or arg.shape != (m, cout) or w.shape != (cout, cin) or not z.is_contiguous():
+        raise ValueError(f"bn_relu_linear_max_backward: bad input z {z.dtype} {tuple(z.shape)}, "
+                         f"w {tuple(w.shape)}, grad {tuple(grad.shape)}")
+    grad, arg, w = grad.contiguous(), arg.contiguous(), w.detach().contiguous()
+    gamma, mean, invstd = gamma.detach().contiguous(), mean.contiguous(), invstd.contiguous()
+    dz = torch.empty_like(z)
+    dgamma, dbeta = torch.empty(cin, dtype=torch.float64), torch.empty(cin, dtype=torch.float64)
+    dw = torch.empty((cout, cin), dtype=torch.float32)
+    library().tfn_bn_relu_linear_max_backward_f32(
+        grad.data_ptr(), arg.data_ptr(), z.data_ptr(), w.data_ptr(), m, k, cin, cout, gamma.data_ptr(),
+        mean.data_ptr(), invstd.data_ptr(), a.data_ptr(), b.data_ptr(), int(threads), dz.data_ptr(),
+        dgamma.data_ptr(), dbeta.data_ptr(), dw.data_ptr())
+    return dz, dgamma, dbeta, dw
 
 
 def grouped_affine(p, r, pos, centres, nbr, rows, dtype, threads: int):
@@ -310,20 +347,21 @@ def _check_grouped(pos, centres, nbr, rows, num_points, check_indices=True):
             raise ValueError(f"grouped_affine: {name} indices outside [0, {bound})")
 
 
-def bn_relu_forward(z, gamma, beta, eps: float, threads: int):
+def bn_relu_forward(z, gamma, beta, eps: float, threads: int, apply: bool = True):
     """Training BatchNorm + ReLU of z (M, C) contiguous float32/bfloat16 CPU: -> (y (M, C) in z's
-    dtype, mean (C,), biased var (C,) float64, a, b (C,) float32: y = max(0, z a + b))."""
+    dtype, mean (C,), biased var (C,) float64, a, b (C,) float32: y = max(0, z a + b)); with
+    apply=False the statistics only (y None: a fused consumer applies them)."""
     import torch
 
     m, c = z.shape
     bf16 = _dtype_flag(z)
     gamma, beta = gamma.detach().float().contiguous(), beta.detach().float().contiguous()
-    y = torch.empty_like(z)
+    y = torch.empty_like(z) if apply else None
     mean, var = torch.empty(c, dtype=torch.float64), torch.empty(c, dtype=torch.float64)
     a, b = torch.empty(c), torch.empty(c)
     library().tfn_bn_relu_forward(z.data_ptr(), m, c, bf16, gamma.data_ptr(), beta.data_ptr(), float(eps),
-                                  int(threads), y.data_ptr(), mean.data_ptr(), var.data_ptr(), a.data_ptr(),
-                                  b.data_ptr())
+                                  int(threads), None if y is None else y.data_ptr(), mean.data_ptr(),
+                                  var.data_ptr(), a.data_ptr(), b.data_ptr())
     return y, mean, var, a, b
 
 
