@@ -442,62 +442,42 @@ def test_fused_pointnet_inference_matches_float32(module):
     assert err_fp32 <= 1e-5 * scale and (results["fused_fp32"][~valid] == 0).all(), (err_fp32, scale)
 
 
-def test_fused_pointnet_inference_is_independent_of_threads():
+@pytest.mark.parametrize("bf16", [False, True], ids=["fp32", "bf16"])
+def test_fused_pointnet_inference_is_independent_of_threads(bf16):
     """Every centre is computed alone: 1, 2 or 3 threads (split over centres, or over output
-    columns for a single centre) give bit-identical outputs."""
+    columns for a single centre, the global layer's case) give bit-identical outputs, equal to a
+    float32 evaluation of the same function: float32 within 1e-5 of its scale (summation order,
+    fused multiply-adds); bf16 within 1% (inputs of layers 2-3 rounded to bf16 as the kernel does,
+    the hidden layer and the output rounded). 13 neighbours: partial register tiles."""
     from tfn import native
     if native.library() is None:
         pytest.skip("no C compiler: the PyTorch path is the only one")
     g = torch.Generator().manual_seed(3)
-    n, s, k, c1, c2, c3 = 300, 50, 13, 16, 64, 128
-    pos = torch.rand(n, 3, generator=g)
-    nbr = torch.randint(0, n, (s, k), generator=g)
-    centres = pos[nbr[:, 0]].contiguous()
-    args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
-            torch.randn(c1 // 2, c2, 2, generator=g).bfloat16(), torch.randn(c2, generator=g),
-            torch.randn(c2 // 2, c3, 2, generator=g).bfloat16(), torch.randn(c3, generator=g))
-    outs = [native.pointnet_max(*args, threads=t) for t in (1, 2, 3)]
-    if outs[0] is None:
-        pytest.skip("this CPU/compiler has no AVX512-BF16: the PyTorch path is used")
-    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
-    # one centre: the threads split its output columns instead (the global layer's case)
-    for t in (2, 3):
-        one = native.pointnet_max(torch.tensor([5]), *args[1:], threads=t)
-        assert torch.equal(one[0], outs[0][5])
-    # against a float32 evaluation of the same function (inputs of layers 2-3 rounded to bf16 as
-    # the kernel does): 1% of the scale for the bf16 rounding of the hidden layer and output
-    h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5]).bfloat16().float()
-    w2 = args[6].float().permute(0, 2, 1).reshape(c1, c2)
-    w3 = args[8].float().permute(0, 2, 1).reshape(c2, c3)
-    h2 = torch.relu(h1 @ w2 + args[7]).bfloat16().float()
-    ref = (h2 @ w3).amax(1) + args[9]
-    torch.testing.assert_close(outs[0].float(), ref, rtol=0, atol=0.01 * float(ref.abs().max()))
-
-
-def test_fused_pointnet_inference_fp32_is_independent_of_threads():
-    """The float32 kernel: 1, 2 or 3 threads (over centres, or over output columns for a single
-    centre) give bit-identical outputs, equal to a float32 evaluation of the same function within
-    1e-5 of its scale (summation order, fused multiply-adds); 13 neighbours: a padded 6-row tile."""
-    from tfn import native
-    if native.library() is None:
-        pytest.skip("no C compiler: the PyTorch path is the only one")
-    g = torch.Generator().manual_seed(3)
-    n, s, k, c1, c2, c3 = 300, 50, 13, 16, 32, 48
+    n, s, k, c1 = 300, 50, 13, 16
+    c2, c3 = (64, 128) if bf16 else (32, 48)
     pos = torch.rand(n, 3, generator=g)
     nbr = torch.randint(0, n, (s, k), generator=g)
     centres = pos[nbr[:, 0]].contiguous()
     w2, w3 = torch.randn(c2, c1, generator=g), torch.randn(c3, c2, generator=g)
+    if bf16:
+        w2, w3 = w2.bfloat16().float(), w3.bfloat16().float()
+    pack = native.vnni_pairs if bf16 else native.panels16
     args = (torch.arange(s), nbr, pos, centres, torch.randn(n, c1, generator=g), torch.randn(3, c1, generator=g),
-            native.panels16(w2), torch.randn(c2, generator=g), native.panels16(w3), torch.randn(c3, generator=g))
+            pack(w2.bfloat16() if bf16 else w2), torch.randn(c2, generator=g),
+            pack(w3.bfloat16() if bf16 else w3), torch.randn(c3, generator=g))
     outs = [native.pointnet_max(*args, threads=t) for t in (1, 2, 3)]
+    if outs[0] is None:
+        pytest.skip("this CPU/compiler has no AVX512-BF16: the PyTorch path is used")
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
     for t in (2, 3):
         one = native.pointnet_max(torch.tensor([5]), *args[1:], threads=t)
         assert torch.equal(one[0], outs[0][5])
-    h1 = torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5])
-    h2 = torch.relu(h1 @ w2.t() + args[7])
+    rounded = (lambda t: t.bfloat16().float()) if bf16 else (lambda t: t)
+    h1 = rounded(torch.relu(args[4][nbr] + (pos[nbr] - centres[:, None]) @ args[5]))
+    h2 = rounded(torch.relu(h1 @ w2.t() + args[7]))
     ref = (h2 @ w3.t()).amax(1) + args[9]
-    torch.testing.assert_close(outs[0], ref, rtol=0, atol=1e-5 * float(ref.abs().max()))
+    tol = (1e-2 if bf16 else 1e-5) * float(ref.abs().max())
+    torch.testing.assert_close(outs[0].float(), ref, rtol=0, atol=tol)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -642,16 +642,30 @@ static int64_t pn_split(int64_t s, int64_t c3, int64_t width, int64_t threads, i
     return n;
 }
 
-#if defined(__AVX512F__) && defined(__AVX512BF16__)
-#define PN_FUSED 1
+/* one thread's share of a fused layer; w2, w3 and out are in the layout and dtype of the kernel
+   (bf16: VNNI pairs [cin / 2][cout][2], bf16 out; float32: panels [cout / 16][cin][16]) */
 typedef struct {
     const int64_t *rows, *nbr; int64_t lo, hi, k;
     const float *pos, *centres, *p1, *r1;      /* r1: (3, c1), the x, y, z columns of W1rel */
-    const uint16_t *w2, *w3; const float *b2, *b3;   /* w: [cin / 2][cout][2] (VNNI pairs) */
+    const void *w2, *w3; const float *b2, *b3;
     int64_t c1, c2, c3;
-    uint16_t *out;
+    void *out;
     int64_t q_lo, q_hi;                        /* the layer-3 output columns of this job */
 } pn_job;
+
+/* run `fn` on copies of `tmpl` for its s centres split by pn_split (columns in blocks of `width`) */
+static void pn_launch(void *(*fn)(void *), const pn_job *tmpl, int64_t s, int64_t width, int64_t threads) {
+    int64_t part[MAX_THREADS][4], n = pn_split(s, tmpl->c3, width, threads, part);
+    pn_job jobs[MAX_THREADS];
+    for (int64_t t = 0; t < n; t++) {
+        jobs[t] = *tmpl;
+        jobs[t].lo = part[t][0]; jobs[t].hi = part[t][1]; jobs[t].q_lo = part[t][2]; jobs[t].q_hi = part[t][3];
+    }
+    run_jobs(fn, jobs, sizeof(pn_job), n);
+}
+
+#if defined(__AVX512F__) && defined(__AVX512BF16__)
+#define PN_FUSED 1
 
 static inline __m512bh pn_bh(__m512i v) { return (__m512bh)v; }
 
@@ -673,6 +687,8 @@ static inline __m512bh pn_bh(__m512i v) { return (__m512bh)v; }
 
 static void *pn_run(void *arg) {
     pn_job *J = (pn_job *)arg;
+    const uint16_t *w2 = (const uint16_t *)J->w2, *w3 = (const uint16_t *)J->w3;
+    uint16_t *out = (uint16_t *)J->out;
     int64_t k = J->k, kp = (k + 3) / 4 * 4, c1 = J->c1, c2 = J->c2, c3 = J->c3;
     uint16_t *h1 = (uint16_t *)aligned_alloc(64, (size_t)((kp * c1 * 2 + 63) / 64 * 64));
     uint16_t *h2 = (uint16_t *)aligned_alloc(64, (size_t)((kp * c2 * 2 + 63) / 64 * 64));
@@ -700,7 +716,7 @@ static void *pn_run(void *arg) {
                 __m512 acc[4][4];
                 for (int r = 0; r < 4; r++)
                     for (int q = 0; q < 4; q++) acc[r][q] = _mm512_loadu_ps(J->b2 + q0 + 16 * q);
-                PN_TILE(h1, c1, J->w2, c2, r0, q0, acc)
+                PN_TILE(h1, c1, w2, c2, r0, q0, acc)
                 for (int r = 0; r < 4; r++)
                     for (int q = 0; q < 4; q++)
                         _mm256_storeu_si256((__m256i *)(h2 + (r0 + r) * c2 + q0 + 16 * q),
@@ -713,12 +729,12 @@ static void *pn_run(void *arg) {
                 __m512 acc[4][4];
                 for (int r = 0; r < 4; r++)
                     for (int q = 0; q < 4; q++) acc[r][q] = _mm512_setzero_ps();
-                PN_TILE(h2, c2, J->w3, c3, r0, q0, acc)
+                PN_TILE(h2, c2, w3, c3, r0, q0, acc)
                 for (int r = 0; r < 4; r++)
                     for (int q = 0; q < 4; q++) best[q] = _mm512_max_ps(best[q], acc[r][q]);
             }
             for (int q = 0; q < 4; q++)
-                _mm256_storeu_si256((__m256i *)(J->out + t * c3 + q0 + 16 * q),
+                _mm256_storeu_si256((__m256i *)(out + t * c3 + q0 + 16 * q),
                                     (__m256i)_mm512_cvtneps_pbh(_mm512_add_ps(best[q], _mm512_loadu_ps(J->b3 + q0 + 16 * q))));
         }
     }
@@ -735,14 +751,8 @@ int64_t tfn_pointnet_max_bf16(const int64_t *rows, int64_t s, const int64_t *nbr
                               int64_t c1, int64_t c2, int64_t c3, int64_t threads, uint16_t *out) {
 #ifdef PN_FUSED
     if (k < 1 || c1 % 16 || c2 % 64 || c3 % 64) return 0;
-    int64_t part[MAX_THREADS][4], n = pn_split(s, c3, 64, threads, part);
-    pn_job jobs[MAX_THREADS];
-    for (int64_t t = 0; t < n; t++) {
-        pn_job j = {rows, nbr, part[t][0], part[t][1], k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3,
-                    out, part[t][2], part[t][3]};
-        jobs[t] = j;
-    }
-    run_jobs(pn_run, jobs, sizeof(pn_job), n);
+    pn_job tmpl = {rows, nbr, 0, 0, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out, 0, 0};
+    pn_launch(pn_run, &tmpl, s, 64, threads);
     return 1;
 #else
     (void)rows; (void)s; (void)nbr; (void)k; (void)pos; (void)centres; (void)p1; (void)r1; (void)w2;
@@ -859,16 +869,11 @@ static inline __attribute__((always_inline)) void f32_tile(const float *a, int64
 
 static inline int64_t f32_padded_rows(int64_t k) { return (k + F32_TILE_ROWS - 1) / F32_TILE_ROWS * F32_TILE_ROWS; }
 
-typedef struct {
-    const int64_t *rows, *nbr; int64_t lo, hi, k;
-    const float *pos, *centres, *p1, *r1, *w2, *b2, *w3, *b3;   /* w: panels [cout / 16][cin][16] */
-    int64_t c1, c2, c3;
-    float *out;
-    int64_t q_lo, q_hi;                        /* the layer-3 output columns of this job */
-} pnf_job;
 
 static void *pnf_run(void *arg) {
-    pnf_job *J = (pnf_job *)arg;
+    pn_job *J = (pn_job *)arg;
+    const float *w2 = (const float *)J->w2, *w3 = (const float *)J->w3;
+    float *out = (float *)J->out;
     int64_t k = J->k, kp = f32_padded_rows(k), c1 = J->c1, c2 = J->c2, c3 = J->c3;
     float *h1 = (float *)malloc(sizeof(float) * kp * c1), *h2 = (float *)malloc(sizeof(float) * kp * c2);
     for (int64_t t = J->lo; t < J->hi; t++) {
@@ -892,7 +897,7 @@ static void *pnf_run(void *arg) {
             for (int64_t r0 = 0; r0 < kp; r0 += F32_TILE_ROWS) {
                 v8f acc[F32_TILE_ROWS][2];
                 for (int r = 0; r < F32_TILE_ROWS; r++) { acc[r][0] = bias0; acc[r][1] = bias1; }
-                f32_tile(h1 + r0 * c1, c1, J->w2 + q0 * c1, c1, acc);
+                f32_tile(h1 + r0 * c1, c1, w2 + q0 * c1, c1, acc);
                 for (int r = 0; r < F32_TILE_ROWS; r++) {
                     v8_store(h2 + (r0 + r) * c2 + q0, v8_relu(acc[r][0]));
                     v8_store(h2 + (r0 + r) * c2 + q0 + 8, v8_relu(acc[r][1]));
@@ -904,11 +909,11 @@ static void *pnf_run(void *arg) {
             for (int64_t r0 = 0; r0 < kp; r0 += F32_TILE_ROWS) {
                 v8f acc[F32_TILE_ROWS][2];
                 for (int r = 0; r < F32_TILE_ROWS; r++) { acc[r][0] = v8_set1(0.0f); acc[r][1] = acc[r][0]; }
-                f32_tile(h2 + r0 * c2, c2, J->w3 + q0 * c2, c2, acc);
+                f32_tile(h2 + r0 * c2, c2, w3 + q0 * c2, c2, acc);
                 for (int r = 0; r < F32_TILE_ROWS; r++) { best0 = v8_max(best0, acc[r][0]); best1 = v8_max(best1, acc[r][1]); }
             }
-            v8_store(J->out + t * c3 + q0, best0 + v8_load(J->b3 + q0));
-            v8_store(J->out + t * c3 + q0 + 8, best1 + v8_load(J->b3 + q0 + 8));
+            v8_store(out + t * c3 + q0, best0 + v8_load(J->b3 + q0));
+            v8_store(out + t * c3 + q0 + 8, best1 + v8_load(J->b3 + q0 + 8));
         }
     }
     free(h1); free(h2);
@@ -923,14 +928,8 @@ int64_t tfn_pointnet_max_f32(const int64_t *rows, int64_t s, const int64_t *nbr,
                              const float *w2, const float *b2, const float *w3, const float *b3,
                              int64_t c1, int64_t c2, int64_t c3, int64_t threads, float *out) {
     if (k < 1 || c1 % 8 || c2 % 16 || c3 % 16) return 0;
-    int64_t part[MAX_THREADS][4], n = pn_split(s, c3, 16, threads, part);
-    pnf_job jobs[MAX_THREADS];
-    for (int64_t t = 0; t < n; t++) {
-        pnf_job j = {rows, nbr, part[t][0], part[t][1], k, pos, centres, p1, r1, w2, b2, w3, b3, c1, c2, c3,
-                     out, part[t][2], part[t][3]};
-        jobs[t] = j;
-    }
-    run_jobs(pnf_run, jobs, sizeof(pnf_job), n);
+    pn_job tmpl = {rows, nbr, 0, 0, k, pos, centres, p1, r1, w2, w3, b2, b3, c1, c2, c3, out, 0, 0};
+    pn_launch(pnf_run, &tmpl, s, 16, threads);
     return 1;
 }
 
