@@ -36,9 +36,22 @@ import numpy as np
 
 from .hardware import isa_cap
 
-_SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "native.c")
-with open(_SOURCE_FILE) as _f:
-    _SOURCE = _f.read()
+SOURCE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
+SOURCES = ("common.h", "pointops.c", "linear_max.c", "batchnorm.c", "grouped_affine.c", "pointnet_bf16.c",
+           "pointnet_f32.c", "bn_linear_max.c")
+"""The C files of the library, in tfn/csrc, compiled as one translation unit in this order (each
+file may use what the files before it define; `#line` keeps the compiler's messages per file)."""
+
+
+def _read_sources() -> str:
+    parts = []
+    for name in SOURCES:
+        with open(os.path.join(SOURCE_DIR, name)) as f:
+            parts.append(f'#line 1 "{name}"\n' + f.read())
+    return "\n".join(parts)
+
+
+_SOURCE = _read_sources()
 
 KERNELS = ("pointops", "linear_max", "fused_inference", "grouped_first_layer", "bn_relu")
 """The kernel families: sampling and neighbours (fps, knn); the training last Linear + max over
