@@ -10,7 +10,7 @@ import pytest
 @pytest.mark.parametrize("suite,keys", [
     ("sim", ["particle_substeps_per_s", "seconds_per_env_step", "profile_5k"]),
     ("render", ["render_ms_128"]),
-    ("tfn", ["train_step_s_2000", "infer_ms_2000"]),
+    ("tfn", ["train_step_s_2000", "infer_ms_2000", "serve_roundtrip_ms_2000", "serve_overhead_ms_2000"]),
 ])
 def test_bench_suite_ends_with_json(suite, keys):
     extra = ["--no-compile"] if suite == "sim" else []
@@ -20,5 +20,5 @@ def test_bench_suite_ends_with_json(suite, keys):
     for key in keys:
         assert key in result
     for key, value in result.items():
-        if isinstance(value, float):
+        if isinstance(value, float) and "overhead" not in key:    # a difference of two timings may be < 0
             assert value > 0, key

@@ -14,6 +14,9 @@ divided by the GEMM rate this machine reaches at the chosen precision, measured 
 `*_floor_ratio_*` = measured time / floor, with the rate probed right before the timed steps (or
 inference calls) it is paired with, the median of those probes: 1.0 would mean every cycle spent
 in GEMMs at the machine's best rate. The spread of the probes is in `gemm_gflops_probe_min`.
+
+Serving: the same 2000-point request through tfn.serve on loopback TCP (a server thread, a
+PolicyClient) against act() in process, alternating call by call: `serve_overhead_ms_2000`.
 """
 from __future__ import annotations
 
@@ -134,6 +137,40 @@ def time_inference(n_points: int, k: int, reps: int, precision: str = "auto",
     return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act)), probes
 
 
+def time_serving(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float]:
+    """-> (median ms of act() in process, median ms of the same request through tfn.serve on
+    loopback TCP from a PolicyClient), the two alternating call by call."""
+    import threading
+
+    from tfn.client import PolicyClient
+    from tfn.serve import PolicyHandler, PolicyServer
+
+    policy, _ = _policy(n_points, k, precision, False)
+    policy.eval()
+    obs = _observation(n_points)
+    server = PolicyServer(PolicyHandler(policy, {"method": "toolflownet", "path": "bench"}), "tcp://127.0.0.1:*",
+                          poll_s=0.01)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    local, remote = [], []
+    try:
+        with PolicyClient(server.endpoint, timeout_s=60) as client:
+            for i in range(reps + 2):
+                t0 = time.perf_counter()
+                policy.act(obs)
+                t1 = time.perf_counter()
+                client.act(obs["points"], classes=obs["classes"], pivot=obs["pivot"])
+                t2 = time.perf_counter()
+                if i >= 2:                                   # two warm-up calls
+                    local.append(t1 - t0)
+                    remote.append(t2 - t1)
+    finally:
+        server.stop()
+        thread.join(timeout=5)
+        server.close()
+    return 1e3 * float(np.median(local)), 1e3 * float(np.median(remote))
+
+
 def model_flops(n_points: int, k: int, batch: int) -> tuple[float, float]:
     """-> (FLOPs of one training step, forward and backward, of `batch` clouds; FLOPs of one
     inference of one cloud), counted on the PyTorch reference path in float32 (the native kernels
@@ -204,6 +241,8 @@ def run(args) -> dict:
         res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, "fp32")
     (res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"],
      infer_rates) = time_inference(2000, 64, reps, name, probe=probe)
+    res["serve_inprocess_ms_2000"], res["serve_roundtrip_ms_2000"] = time_serving(2000, 64, reps, name)
+    res["serve_overhead_ms_2000"] = res["serve_roundtrip_ms_2000"] - res["serve_inprocess_ms_2000"]
     probes = [gemm_rate(precision.dtype)] + infer_rates + [r for rates in timed.values() for r in rates]
     rate, shape = max(probes, key=lambda p: p[0])
     res["gemm_gflops"], res["gemm_shape"] = rate / 1e9, list(shape)
