@@ -1,0 +1,311 @@
+"""Real demonstrations into the dataset tfn.train reads, as in the paper's physical experiments.
+
+    python -m tfn.real convert RECORDING OUT [--min-translation 0.01] [--hsv-lo H S V] [--hsv-hi H S V]
+
+A recording (docs/real.md) holds per step the RGB and depth images of one camera, its
+intrinsics and extrinsics, and the robot's end-effector pose; once, the tool's mesh and the
+gripper-to-tool transform. The conversion builds per kept step the segmented cloud of the
+physical protocol:
+
+- target points: the depth pixels whose colour lies in an HSV box (`hsv_lo`..`hsv_hi`, each
+  component in [0, 1], hue in turns; a box with lo hue > hi hue wraps through red), back-projected
+  into the world frame;
+- tool points: a seeded sample of the mesh surface, posed by T_world_ee @ T_ee_tool;
+
+and the action from consecutive end-effector poses, composed as the paper does until the pivot
+has moved at least `min_translation` (1 cm: the raw 2-3 mm steps made jerky motions): per kept
+step t and the next kept step t', the SE(3) delta about the pivot that takes the tool from its
+pose at t to its pose at t' ([dx, dy, dz] = the pivot's displacement, [rx, ry, rz] the rotation
+vector of R_t' R_t^T, world frame, metres and radians). A tail shorter than `min_translation` is
+dropped. Flow labels follow from it in tfn.data exactly as for simulated demonstrations.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from fluidsim.transforms import matrix_to_rotvec
+
+RECORDING_FORMAT = "tfn-recording"
+RECORDING_VERSION = 1
+META_FILE = "recording.json"
+STEP_FIELDS = ("rgb", "depth", "K", "T_world_camera", "T_world_ee")
+CLASS_NAMES = ["tool", "target"]
+
+
+class RecordingError(ValueError):
+    """A recording that does not follow docs/real.md (names the file, step and field)."""
+
+
+@dataclass
+class ConvertOptions:
+    min_translation: float = 0.01          # m: composed actions move the pivot at least this far
+    tool_points: int = 500                 # samples of the tool mesh surface
+    hsv_lo: tuple = (0.25, 0.4, 0.2)       # HSV box of the target's colour, components in [0, 1]
+    hsv_hi: tuple = (0.45, 1.0, 1.0)
+    max_target_points: int = 1500          # a seeded subsample beyond this many
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (np.isfinite(self.min_translation) and self.min_translation > 0):
+            raise ValueError(f"min_translation must be a positive number of metres, got {self.min_translation}")
+        for name in ("tool_points", "max_target_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("hsv_lo", "hsv_hi"):
+            v = np.asarray(getattr(self, name), float)
+            if v.shape != (3,) or not np.all((v >= 0) & (v <= 1)):
+                raise ValueError(f"{name} must be 3 numbers in [0, 1] (hue in turns), got {getattr(self, name)}")
+
+
+# --- reading ---------------------------------------------------------------------------------------
+def _rigid(t: np.ndarray, where: str) -> np.ndarray:
+    t = np.asarray(t, np.float64)
+    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
+        raise RecordingError(f"{where}: must be a finite 4x4 transform, got shape {t.shape}")
+    r = t[:3, :3]
+    if not (np.allclose(r.T @ r, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0 and np.allclose(t[3], [0, 0, 0, 1])):
+        raise RecordingError(f"{where}: is not a rigid transform (rotation not orthonormal, or last row not 0 0 0 1)")
+    return t
+
+
+def read_meta(folder: str) -> dict:
+    path = os.path.join(folder, META_FILE)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{folder}: no {META_FILE} (not a recording; see docs/real.md)")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RecordingError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != RECORDING_FORMAT or meta.get("version") != RECORDING_VERSION:
+        raise RecordingError(f"{path}: not a {RECORDING_FORMAT} v{RECORDING_VERSION} recording")
+    missing = [k for k in ("task", "action_dims", "tool_mesh", "T_ee_tool", "pivot_tool", "steps") if k not in meta]
+    if missing:
+        raise RecordingError(f"{path}: missing fields {missing}")
+    meta["T_ee_tool"] = _rigid(meta["T_ee_tool"], f"{path}: T_ee_tool")
+    pivot = np.asarray(meta["pivot_tool"], np.float64)
+    if pivot.shape != (3,) or not np.all(np.isfinite(pivot)):
+        raise RecordingError(f"{path}: pivot_tool must be 3 finite numbers (m, tool frame)")
+    meta["pivot_tool"] = pivot
+    if not (isinstance(meta["steps"], int) and meta["steps"] >= 2):
+        raise RecordingError(f"{path}: steps must be an integer of at least 2, got {meta['steps']!r}")
+    return meta
+
+
+def read_step(folder: str, t: int) -> dict:
+    path = os.path.join(folder, f"step_{t:05d}.npz")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            step = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise RecordingError(f"{path}: cannot be read as an npz of arrays ({exc})") from None
+    missing = [k for k in STEP_FIELDS if k not in step]
+    if missing:
+        raise RecordingError(f"{path} (step {t}): missing fields {missing}")
+    rgb, depth, k = step["rgb"], step["depth"], np.asarray(step["K"], np.float64)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise RecordingError(f"{path} (step {t}): rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
+    if depth.shape != rgb.shape[:2] or depth.dtype.kind != "f":
+        raise RecordingError(f"{path} (step {t}): depth must be (H, W) float metres matching rgb {rgb.shape[:2]}, "
+                             f"got {depth.dtype} {depth.shape}")
+    h, w = depth.shape
+    if k.shape != (3, 3) or not (0 <= k[0, 2] <= w and 0 <= k[1, 2] <= h and k[0, 0] > 0 and k[1, 1] > 0):
+        raise RecordingError(f"{path} (step {t}): K must be a 3x3 intrinsic matrix for {w}x{h} images "
+                             f"(principal point inside the image), got {k.tolist()}")
+    step["K"] = k
+    step["T_world_camera"] = _rigid(step["T_world_camera"], f"{path} (step {t}): T_world_camera")
+    step["T_world_ee"] = _rigid(step["T_world_ee"], f"{path} (step {t}): T_world_ee")
+    return step
+
+
+# --- the pieces of a converted step ------------------------------------------------------------------
+def hsv_mask(rgb: np.ndarray, lo, hi) -> np.ndarray:
+    """(H, W) bool: pixels of (H, W, 3) uint8 RGB whose HSV (each in [0, 1]) lies in [lo, hi];
+    a hue range with lo > hi wraps through 0 (red)."""
+    x = rgb.astype(np.float64) / 255.0
+    v = x.max(-1)
+    c = v - x.min(-1)
+    s = np.where(v > 0, c / np.maximum(v, 1e-12), 0.0)
+    r, g, b = x[..., 0], x[..., 1], x[..., 2]
+    safe = np.maximum(c, 1e-12)
+    hue = np.where(v == r, ((g - b) / safe) % 6, np.where(v == g, (b - r) / safe + 2, (r - g) / safe + 4)) / 6.0
+    hue = np.where(c > 0, hue, 0.0)
+    in_hue = (hue >= lo[0]) & (hue <= hi[0]) if lo[0] <= hi[0] else (hue >= lo[0]) | (hue <= hi[0])
+    return in_hue & (s >= lo[1]) & (s <= hi[1]) & (v >= lo[2]) & (v <= hi[2])
+
+
+def backproject(depth: np.ndarray, k: np.ndarray, t_world_camera: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """World points (M, 3) of the masked pixels with depth > 0 (metres along the optical axis;
+    pixel centres at integer + 0.5; camera frame x right, y down, z forward, as OpenCV)."""
+    v, u = np.nonzero(mask & (depth > 0))
+    z = depth[v, u].astype(np.float64)
+    x = (u + 0.5 - k[0, 2]) / k[0, 0] * z
+    y = (v + 0.5 - k[1, 2]) / k[1, 1] * z
+    cam = np.stack([x, y, z, np.ones_like(z)], 1)
+    return (cam @ t_world_camera.T)[:, :3]
+
+
+def sample_tool(mesh_path: str, n: int, seed: int) -> np.ndarray:
+    """(n, 3) points on the tool mesh's surface (its own frame, metres), seeded."""
+    import trimesh
+
+    try:
+        mesh = trimesh.load(mesh_path, force="mesh")
+    except Exception as exc:                # any loader error: the file is the problem
+        raise RecordingError(f"{mesh_path}: cannot be loaded as a mesh ({exc})") from None
+    if len(mesh.faces) == 0:
+        raise RecordingError(f"{mesh_path}: the mesh has no faces")
+    points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(points, np.float64)
+
+
+def compose(pivots: np.ndarray, min_translation: float) -> list[int]:
+    """Indices of the kept steps: from step 0, each next kept step is the first whose pivot is at
+    least `min_translation` from the last kept one's; the last kept step ends the last action."""
+    kept = [0]
+    for t in range(1, len(pivots)):
+        if np.linalg.norm(pivots[t] - pivots[kept[-1]]) >= min_translation:
+            kept.append(t)
+    return kept
+
+
+def delta_between(pose_a: np.ndarray, pose_b: np.ndarray, pivot_a: np.ndarray, pivot_b: np.ndarray) -> np.ndarray:
+    """The 6-vector SE(3) delta about the pivot that takes a tool from pose_a to pose_b."""
+    rot = pose_b[:3, :3] @ pose_a[:3, :3].T
+    return np.concatenate([pivot_b - pivot_a, matrix_to_rotvec(rot)])
+
+
+# --- the conversion ----------------------------------------------------------------------------------
+def convert(folder: str, out: str, options: ConvertOptions | None = None) -> str:
+    """Convert the recording in `folder` into a dataset in `out` (tasks.dataset format); -> out."""
+    from tasks.dataset import DatasetWriter
+
+    options = options or ConvertOptions()
+    meta = read_meta(folder)
+    steps = [read_step(folder, t) for t in range(meta["steps"])]
+    tool_local = sample_tool(os.path.join(folder, meta["tool_mesh"]), options.tool_points, options.seed)
+    poses = [s["T_world_ee"] @ meta["T_ee_tool"] for s in steps]
+    pivots = np.array([p[:3, :3] @ meta["pivot_tool"] + p[:3, 3] for p in poses])
+    kept = compose(pivots, options.min_translation)
+    if len(kept) < 2:
+        raise RecordingError(f"{folder}: the pivot never moves {options.min_translation} m: no action to learn")
+    rng = np.random.default_rng(options.seed)
+    episode = []
+    for a, b in zip(kept[:-1], kept[1:]):
+        step, pose = steps[a], poses[a]
+        tool = tool_local @ pose[:3, :3].T + pose[:3, 3]
+        target = backproject(step["depth"], step["K"], step["T_world_camera"],
+                             hsv_mask(step["rgb"], options.hsv_lo, options.hsv_hi))
+        if len(target) > options.max_target_points:
+            target = target[np.sort(rng.choice(len(target), options.max_target_points, replace=False))]
+        quat = _quaternion(pose[:3, :3])
+        episode.append({"points": np.concatenate([tool, target]),
+                        "classes": np.concatenate([np.zeros(len(tool), np.int64), np.ones(len(target), np.int64)]),
+                        "tool_pose": pose, "pivot": pivots[a],
+                        "action": delta_between(pose, poses[b], pivots[a], pivots[b]),
+                        "state": np.concatenate([pose[:3, 3], quat]), "reward": 0.0})
+    writer = DatasetWriter(out, meta["task"], CLASS_NAMES, list(meta["action_dims"]),
+                           {"source": "real", "recording": os.path.abspath(folder),
+                            "min_translation": options.min_translation})
+    writer.add_episode(int(meta.get("episode_seed", 0)), episode)
+    return out
+
+
+def _quaternion(r: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(r).as_quat().astype(np.float64)      # x, y, z, w
+
+
+# --- a recording made by the simulator (the pipeline end to end without a robot) --------------------
+def shape_mesh(shape):
+    """A trimesh of a fluidsim shape in its own frame: a MeshSDF's mesh, or the union of the solid
+    boxes of a BoxContainer / Box (overlapping parts are fine for surface sampling)."""
+    import trimesh
+
+    if hasattr(shape, "mesh"):
+        return shape.mesh.copy()
+    parts = shape.parts() if hasattr(shape, "parts") else None
+    if not parts:
+        raise ValueError(f"no mesh for a {type(shape).__name__}")
+    boxes = [trimesh.creation.box(extents=2 * np.asarray(p.half), transform=_translation(p.center)) for p in parts]
+    return trimesh.util.concatenate(boxes)
+
+
+def _translation(v) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, 3] = v
+    return t
+
+
+def record_from_sim(task: str, folder: str, seed: int = 0, steps: int | None = None,
+                    t_ee_tool: np.ndarray | None = None, **task_overrides) -> dict:
+    """Write a recording (docs/real.md) of the task's scripted demonstrator from seed `seed`: the
+    observation camera's RGB and depth, its K and pose, the end-effector pose T_world_ee =
+    T_world_tool @ inv(T_ee_tool) per env step, and the tool's mesh (tool.stl). -> {"tool_poses":
+    (T, 4, 4), "pivots": (T, 3), "actions": (T - 1, 6) executed per inner step, "action_repeat"}."""
+    import tasks
+
+    env = tasks.make(task, **task_overrides)
+    unwrapped = env.unwrapped
+    t_ee_tool = np.eye(4) if t_ee_tool is None else _rigid(t_ee_tool, "t_ee_tool")
+    os.makedirs(folder, exist_ok=True)
+    obs, info = env.reset(seed=seed)
+    act = unwrapped.demonstrator()
+    observer, camera = unwrapped.observer, unwrapped.observer.camera
+    horizon = steps or int(unwrapped.config["horizon"])
+    poses, pivots, actions = [], [], []
+    for t in range(horizon):
+        frame = observer.renderer.render(camera, rgb=True)
+        pose = np.asarray(unwrapped.tool_pose(), np.float64)
+        poses.append(pose)
+        pivots.append(np.asarray(unwrapped.pivot_world(pose), np.float64))
+        np.savez(os.path.join(folder, f"step_{t:05d}.npz"), rgb=frame.rgb, depth=frame.depth.astype(np.float32),
+                 K=camera.intrinsics(), T_world_camera=camera.camera_to_world(),
+                 T_world_ee=pose @ np.linalg.inv(t_ee_tool))
+        if t + 1 < horizon:
+            obs, _, terminated, truncated, info = env.step(act(obs, info))
+            actions.append(np.asarray(info["action_executed"], np.float64))
+    shape_mesh(unwrapped.world.tools[0]).export(os.path.join(folder, "tool.stl"))     # tool 0: the task's tool
+    pivot_tool = np.linalg.inv(poses[0]) @ np.append(pivots[0], 1.0)
+    meta = {"format": RECORDING_FORMAT, "version": RECORDING_VERSION, "task": task,
+            "action_dims": [int(d) for d in unwrapped.spec_info["action_dims"]], "tool_mesh": "tool.stl",
+            "T_ee_tool": t_ee_tool.tolist(), "pivot_tool": pivot_tool[:3].tolist(), "steps": horizon,
+            "episode_seed": int(seed), "source": f"fluidsim: {task} demonstrator, seed {seed}"}
+    with open(os.path.join(folder, META_FILE), "w") as f:
+        json.dump(meta, f, indent=1)
+    env.close()
+    return {"tool_poses": np.array(poses), "pivots": np.array(pivots), "actions": np.array(actions),
+            "action_repeat": int(unwrapped.config["action_repeat"])}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tfn.real", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    conv = sub.add_parser("convert", help="a recording (docs/real.md) -> a dataset for tfn.train")
+    conv.add_argument("recording")
+    conv.add_argument("out")
+    conv.add_argument("--min-translation", type=float, default=ConvertOptions.min_translation)
+    conv.add_argument("--tool-points", type=int, default=ConvertOptions.tool_points)
+    conv.add_argument("--hsv-lo", type=float, nargs=3, default=ConvertOptions.hsv_lo)
+    conv.add_argument("--hsv-hi", type=float, nargs=3, default=ConvertOptions.hsv_hi)
+    conv.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    try:
+        options = ConvertOptions(args.min_translation, args.tool_points, tuple(args.hsv_lo), tuple(args.hsv_hi),
+                                 seed=args.seed)
+        out = convert(args.recording, args.out, options)
+    except (RecordingError, ValueError, FileNotFoundError) as exc:
+        parser.error(str(exc))
+    print(f"[tfn.real] {args.recording} -> {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
