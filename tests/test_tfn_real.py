@@ -189,3 +189,25 @@ def test_a_converted_episode_replays_through_the_server_bit_for_bit(converted, t
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_the_real_config_trains_translation_only_on_a_converted_recording(converted, tmp_path):
+    """configs/real_toolflownet_paper.yaml (shortened): a recording converted with action dims
+    0 1 2 trains without any env, keeps the last weights as best.pt, and that policy moves the
+    tool by translation only; a missing dataset says how to make one."""
+    from tfn import checkpoint
+    from tfn import train as tfn_train
+    cfg_path = os.path.join(os.path.dirname(__file__), "..", "configs", "real_toolflownet_paper.yaml")
+    data = tmp_path / "real"
+    real.convert(str(converted[0]), str(data), real.ConvertOptions(tool_points=200, action_dims=(0, 1, 2)))
+    overrides = [f"data.path={data}", "data.num_demos=1", "task=PourWater-3D", f"run_dir={tmp_path / 'run'}",
+                 "train.epochs=1", "train.progress=false", "policy.max_points=256", "policy.neighbors1=16",
+                 "policy.neighbors2=16"]
+    assert tfn_train.main(["--config", cfg_path, *overrides]) == 0
+    policy, payload = checkpoint.load_policy(str(tmp_path / "run" / "best.pt"))
+    assert payload["action_dims"] == [0, 1, 2] and len(policy.act({
+        "points": np.random.default_rng(0).uniform(0, 0.3, (300, 3)).astype(np.float32),
+        "classes": np.r_[np.zeros(100, np.int64), np.ones(200, np.int64)], "pivot": np.zeros(3, np.float32)})) == 3
+    with pytest.raises(FileNotFoundError, match="python -m tfn.real convert"):
+        tfn_train.main(["--config", cfg_path, *overrides[1:], f"data.path={tmp_path / 'none'}",
+                        f"run_dir={tmp_path / 'run2'}"])

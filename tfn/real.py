@@ -50,8 +50,13 @@ class ConvertOptions:
     hsv_hi: tuple = (0.45, 1.0, 1.0)
     max_target_points: int = 1500          # a seeded subsample beyond this many
     seed: int = 0
+    action_dims: tuple | None = None       # the dims the policy controls (None: the recording's)
 
     def __post_init__(self):
+        if self.action_dims is not None:
+            dims = list(self.action_dims)
+            if not dims or len(set(dims)) != len(dims) or any(d not in range(6) for d in dims):
+                raise ValueError(f"action_dims must be distinct indices into [dx, dy, dz, rx, ry, rz], got {dims}")
         if not (np.isfinite(self.min_translation) and self.min_translation > 0):
             raise ValueError(f"min_translation must be a positive number of metres, got {self.min_translation}")
         for name in ("tool_points", "max_target_points"):
@@ -210,7 +215,8 @@ def convert(folder: str, out: str, options: ConvertOptions | None = None) -> str
                         "tool_pose": pose, "pivot": pivots[a],
                         "action": delta_between(pose, poses[b], pivots[a], pivots[b]),
                         "state": np.concatenate([pose[:3, 3], quat]), "reward": 0.0})
-    writer = DatasetWriter(out, meta["task"], CLASS_NAMES, list(meta["action_dims"]),
+    dims = list(meta["action_dims"] if options.action_dims is None else options.action_dims)
+    writer = DatasetWriter(out, meta["task"], CLASS_NAMES, dims,
                            {"source": "real", "recording": os.path.abspath(folder),
                             "min_translation": options.min_translation})
     writer.add_episode(int(meta.get("episode_seed", 0)), episode)
@@ -296,10 +302,12 @@ def main(argv: list[str] | None = None) -> int:
     conv.add_argument("--hsv-lo", type=float, nargs=3, default=ConvertOptions.hsv_lo)
     conv.add_argument("--hsv-hi", type=float, nargs=3, default=ConvertOptions.hsv_hi)
     conv.add_argument("--seed", type=int, default=0)
+    conv.add_argument("--action-dims", type=int, nargs="+", default=None,
+                      help="the dims the policy controls, e.g. 0 1 2 (translation only); default: the recording's")
     args = parser.parse_args(argv)
     try:
         options = ConvertOptions(args.min_translation, args.tool_points, tuple(args.hsv_lo), tuple(args.hsv_hi),
-                                 seed=args.seed)
+                                 seed=args.seed, action_dims=None if args.action_dims is None else tuple(args.action_dims))
         out = convert(args.recording, args.out, options)
     except (RecordingError, ValueError, FileNotFoundError) as exc:
         parser.error(str(exc))

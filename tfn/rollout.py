@@ -31,8 +31,15 @@ def _tasks_generate(task: str, num_episodes: int, out_dir: str, seed: int = 0, *
 
 ENV_FACTORIES: dict[str, Callable] = {"tasks": _tasks_make}
 """name -> factory(task_name, **task_overrides) -> env."""
-GENERATORS: dict[str, Callable] = {"tasks": _tasks_generate}
-"""name -> generator(task_name, num_episodes, out_dir, seed, **task_overrides) (tfn.train.ensure_dataset)."""
+def _recorded_only(task: str, num_episodes: int, out_dir: str, seed: int, **_overrides) -> None:
+    raise FileNotFoundError(f"{out_dir}: {num_episodes} recorded demonstrations of {task} are needed and nothing "
+                            f"generates them: convert recordings with `python -m tfn.real convert RECORDING {out_dir}` "
+                            f"(docs/real.md)")
+
+
+GENERATORS: dict[str, Callable] = {"tasks": _tasks_generate, "recorded": _recorded_only}
+"""name -> generator(task_name, num_episodes, out_dir, seed, **task_overrides) (tfn.train.ensure_dataset);
+"recorded": real demonstrations only (tfn.real), never generated."""
 LEGACY_NAMES = {"tasks:make": "tasks", "tasks:generate_dataset": "tasks"}
 """The "module:function" defaults that older configs and checkpoints hold, read as "tasks"."""
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")

@@ -264,7 +264,8 @@ class Workspace:
     def run(self) -> dict:
         cfg = self.cfg
         self._resume()
-        demo_success = self.demonstrator_success()
+        closed_loop = cfg.eval.episodes > 0      # 0: recorded demonstrations, no env to roll out in
+        demo_success = self.demonstrator_success() if closed_loop else None
         t_start = time.time()
         while self.epoch < cfg.train.epochs:
             t0 = time.time()
@@ -272,7 +273,9 @@ class Workspace:
             self.epoch += 1
             record = {"epoch": self.epoch, "kind": "train", "time_s": round(time.time() - t0, 3), **metrics}
             self._log(record)
-            if self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs:
+            if not closed_loop and self.epoch == cfg.train.epochs:
+                self._save("best.pt", epoch=self.epoch)          # nothing to select by: the last weights
+            elif closed_loop and (self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs):
                 t1 = time.time()
                 ev = self.evaluate()
                 ev["normalized_success"] = ev["success"] / demo_success if demo_success else None
