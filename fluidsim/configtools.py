@@ -8,7 +8,9 @@ checked against the defaults where it enters:
 - an unknown key is a `ConfigError` that names its dotted path and lists the valid keys there;
 - a value must fit its default: the annotated type of a dataclass field (`build`), or the kind
   of a default value in a mapping of defaults (`merge`): number, string, boolean, list, mapping;
-- an override is `dotted.key=value`, the value read as a YAML scalar or flow collection.
+- an override is `dotted.key=value`, the value read as a YAML scalar or flow collection;
+- a YAML file may start with `inherit: other.yaml` (`load_yaml`): the other file first, this one
+  merged over it.
 
 Dataclasses give typed, documented sections (SimConfig, tfn's Config); mappings of default values
 serve the task files, whose YAML is the documentation of every key.
@@ -18,6 +20,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import typing
 from typing import Any, Iterable, Mapping
 
@@ -26,6 +29,25 @@ import yaml
 
 class ConfigError(ValueError):
     """A configuration key or value that does not fit its defaults (says which and where)."""
+
+
+def load_yaml(path: str) -> dict:
+    """The mapping in the YAML file at `path`, with its `inherit: other.yaml` chain resolved (a path
+    relative to the file's folder; the parent is loaded first and this file merged over it)."""
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config must be a mapping, got {type(data).__name__}")
+    parent = data.pop("inherit", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: inherit must name one YAML file, got {parent!r}")
+    return merge(load_yaml(os.path.join(os.path.dirname(os.path.abspath(path)), parent)), data, strict=False,
+                 where=path)
 
 
 def parse_overrides(items: Iterable[str]) -> dict:

@@ -11,22 +11,11 @@ from __future__ import annotations
 
 import os
 
-import yaml
-
-from fluidsim.configtools import ConfigError, merge
+from fluidsim.configtools import load_yaml
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "tasks")
 
 
 def load_yaml_config(filename: str, folder: str = CONFIG_DIR) -> dict:
-    """Load `folder/filename`, resolving `inherit:` chains (the child's keys merged over the parent's)."""
-    path = filename if os.path.isabs(filename) else os.path.join(folder, filename)
-    with open(path) as f:
-        data = yaml.safe_load(f) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: a task config must be a mapping, got {type(data).__name__}")
-    parent = data.pop("inherit", None)
-    if parent is None:
-        return data
-    base = load_yaml_config(parent, os.path.dirname(path))
-    return merge(base, data, strict=False, where=path)
+    """Load `folder/filename` (an absolute path as it is), resolving `inherit:` chains."""
+    return load_yaml(filename if os.path.isabs(filename) else os.path.join(folder, filename))

@@ -193,3 +193,46 @@ def test_predict_flow_hook_matches_act():
             assert out["flow"].shape == (256, 3)
         assert np.allclose(out["rotation"] @ out["rotation"].T, np.eye(3), atol=1e-5)
         assert np.allclose(out["action"], policy.act(obs), atol=1e-6)
+
+
+def _config_policy(name: str) -> PolicyConfig:
+    """The `policy:` section of a shipped config (its inherit chain resolved), at test size."""
+    import os
+
+    from tfn.config import load_config
+    path = os.path.join(os.path.dirname(__file__), "..", "configs", f"{name}.yaml")
+    cfg = load_config(path, ["policy.max_points=256", "policy.neighbors1=16", "policy.neighbors2=16",
+                             "policy.dropout=0.0"])
+    return cfg.policy
+
+
+@pytest.mark.parametrize("name", ["pour3d_toolflownet_cpu", "pour3d_toolflownet-noskip_cpu",
+                                  "pour3d_toolflownet-mseaftersvd_cpu", "pour3d_toolflownet-pmbeforesvd_cpu",
+                                  "pour3d_toolflownet-noconsistency_cpu", "pour3d_directvector_cpu"])
+def test_each_method_and_ablation_learns(tmp_path, name):
+    """Each Table 1 row we ship trains: 60 Adam steps on four clouds with known rigid motions
+    take its loss below half its starting value (the starting loss of a random network is of the
+    order of the motion itself; a method that cannot learn stays there)."""
+    torch.manual_seed(0)
+    rng = np.random.default_rng(5)
+    clouds, actions, pivots = [], [], []
+    for _ in range(4):
+        pivot = rng.uniform(0.2, 0.3, 3)
+        clouds.append(_obs(rng, pivot))
+        actions.append(np.array([rng.uniform(-4e-3, 4e-3), rng.uniform(-4e-3, 4e-3), 0, 0, 0, rng.uniform(-0.03, 0.03)]))
+        pivots.append(pivot)
+    demos = _write_demo_dataset(tmp_path, clouds, actions, pivots)
+    cfg = _config_policy(name)
+    policy = build_policy(cfg, SPEC3)
+    batch = collate([s for s in FlowDataset(demos, cfg.max_points, cfg.target_scale, cfg.hierarchy,
+                                            segmentation=policy.segmentation)])
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    policy.train()
+    losses = []
+    for _ in range(60):
+        loss, _ = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-5:]) < 0.5 * losses[0], (losses[0], losses[-5:])

@@ -125,3 +125,18 @@ def test_action_conversions_round_trip():
     q = torch.randn(50, 3, dtype=torch.float64)
     want = (so3_exp(rv) @ (q - pivot)[..., None]).squeeze(-1) + pivot + action[:, :3]
     torch.testing.assert_close((rot @ q[..., None]).squeeze(-1) + t0, want, atol=1e-12, rtol=0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-5, 1e-3, 0.5])
+def test_so3_log_has_a_finite_gradient_down_to_the_identity(angle):
+    """The rotation vector of a near-identity rotation and its gradient are finite and right
+    (the MSE-after-SVD loss differentiates through it at the tiny per-step rotations)."""
+    from tfn.geometry import so3_exp, so3_log
+    rv = torch.tensor([0.0, 0.0, angle], dtype=torch.float64)
+    rot = so3_exp(rv).clone().requires_grad_()
+    out = so3_log(rot)
+    torch.testing.assert_close(out.detach(), rv, atol=1e-9, rtol=1e-6)
+    out.sum().backward()
+    assert torch.isfinite(rot.grad).all()
+    # d rz / d R[1, 0] is about 1/2 near the identity (vee / 2)
+    assert abs(float(rot.grad[1, 0]) - 0.5) < 0.05

@@ -279,11 +279,13 @@ def test_shipped_configs_load_and_name_their_protocol():
     import glob
     import os
     paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "pour3d_*_*.yaml")))
-    assert len(paths) >= 4
+    assert len(paths) >= 8
     for path in paths:
         cfg = load_config(path)
         task, method, protocol = os.path.basename(path)[:-5].split("_")
+        method, _, variant = method.partition("-")              # "toolflownet-noskip": an ablation
         assert cfg.policy.method == method and cfg.protocol == protocol and cfg.task == "PourWater-3D"
+        assert cfg.run_dir.endswith(os.path.basename(path)[:-5]), path
         if protocol == "paper":
             assert (cfg.policy.max_points, cfg.policy.neighbors1, cfg.train.epochs) == (2000, 64, 500)
             assert (cfg.eval.every_epochs, cfg.eval.episodes, len(cfg.protocol_seeds)) == (25, 25, 5)

@@ -11,9 +11,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-import yaml
-
-from fluidsim.configtools import build, check_range, merge, parse_overrides
+from fluidsim.configtools import build, check_range, load_yaml, merge, parse_overrides
 
 from .hardware import PRECISIONS
 from .policies import PolicyConfig
@@ -102,12 +100,9 @@ def config_from_dict(values: dict) -> Config:
 
 
 def load_config(path: str | None, overrides: list[str] = ()) -> Config:
-    values: dict = {}
-    if path is not None:
-        with open(path) as f:
-            values = yaml.safe_load(f) or {}
-        if not isinstance(values, dict):
-            raise ValueError(f"{path}: a config must be a YAML mapping")
+    """The Config of the YAML file at `path` (its `inherit:` chain resolved; None: the defaults)
+    with `key=value` overrides, checked."""
+    values = {} if path is None else load_yaml(path)
     try:
         return config_from_dict(merge(values, parse_overrides(overrides), strict=False))
     except ValueError as e:

@@ -37,11 +37,15 @@ def so3_log(rot: torch.Tensor) -> torch.Tensor:
     for the tiny per-step rotations of the tasks and for half turns alike.
     """
     cos = ((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1.0, 1.0)
-    theta = torch.acos(cos)
+    # small angles (1 - cos < 1e-7: cos == 1 in float32) take the series theta / (2 sin theta) =
+    # 1/2 + theta^2 / 12 ~ 1/2 + (1 - cos) / 6 without acos, whose derivative is infinite at 1; the
+    # other branch gets a harmless cos there, so no inf * 0 reaches the gradient
+    small = (1 - cos) < 1e-7
+    theta = torch.where(small, torch.zeros_like(cos), torch.acos(torch.where(small, torch.zeros_like(cos), cos)))
     vee = torch.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
                        rot[..., 1, 0] - rot[..., 0, 1]], -1)
     sin = torch.sin(theta)
-    factor = torch.where(theta < 1e-4, 0.5 + theta * theta / 12, theta / (2 * sin.clamp_min(1e-30)))
+    factor = torch.where(small, 0.5 + (1 - cos) / 6, theta / (2 * sin.clamp_min(1e-30)))
     rv = vee * factor[..., None]
     # near pi: axis from the largest column of a a^T (sign from the antisymmetric part)
     near_pi = theta > 3.0

@@ -32,6 +32,12 @@ def consistency_loss(points, rot_hat, t_hat, flow_scaled, tool, scale: float) ->
     return _mean_over_tool((induced - flow_scaled).norm(dim=-1), tool)
 
 
+def flow_point_matching_loss(flow_scaled, flow_gt_scaled, tool) -> torch.Tensor:
+    """Eq. 3 on the flows themselves, before the SVD (the "PM before SVD" ablation):
+    mean_i || f_i - f*_i ||_2 over tool points, in scaled units; no gradient through the SVD."""
+    return _mean_over_tool((flow_scaled - flow_gt_scaled).norm(dim=-1), tool)
+
+
 def flow_mse_loss(flow_scaled, flow_gt_scaled, tool) -> torch.Tensor:
     """Per-point squared flow error (the public code's loss), over tool points only."""
     return _mean_over_tool(((flow_scaled - flow_gt_scaled) ** 2).sum(-1), tool)

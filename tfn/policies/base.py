@@ -57,7 +57,7 @@ class PolicyConfig:
     skip_connections: bool = True    # False: the "No Skip Conn." ablation
     dropout: float = 0.5
     target_scale: float = 250.0      # flows/actions are learnt in metres * target_scale
-    loss: str = "pm"                 # toolflownet: "pm" (Eq. 3) or "mse" (after SVD); directvector: "mse" or "pm"
+    loss: str = "pm"                 # toolflownet: "pm" (Eq. 3), "mse" (after SVD), "pm_before_svd"; directvector: "mse" or "pm"
     consistency_weight: float = 0.1  # lambda of Eq. 4 (paper: 0.1; 0.5 best for PourWater-3D)
     min_tool_points: int = 3         # fewer tool points: the SVD reports a degenerate cloud
     precision: str = "auto"          # MLP arithmetic: "auto" (bf16 where native, else fp32), "fp32", "bf16"

@@ -4,14 +4,19 @@ The network predicts the flow of every point in metres * target_scale; only tool
 weighted Procrustes layer, which gives (R, t0) with q -> R q + t0 about the world origin (the
 centroid-based fit of the paper, written in the world frame). The action is that motion
 re-expressed about the task's pivot, unscaled, with the components outside action_dims zeroed.
-Loss: point matching (Eq. 3) or MSE of the SVD's action, plus lambda * consistency (Eq. 4).
+Loss (`loss`): "pm", point matching after the SVD (Eq. 3); "mse", MSE of the SVD's action; or
+"pm_before_svd", point matching of the predicted flow against the label flow, which never
+back-propagates through the SVD (the paper's "PM before SVD" ablation); plus lambda *
+consistency (Eq. 4). The paper's ablations are configs of this method: No Skip Conn.
+(`skip_connections: false`), MSE after SVD (`loss: mse`), PM before SVD (`loss: pm_before_svd`,
+`consistency_weight: 0`), No Consistency (`consistency_weight: 0`).
 """
 from __future__ import annotations
 
 import torch
 
 from ..geometry import motion_to_action
-from ..losses import action_mse_loss, consistency_loss, point_matching_loss
+from ..losses import action_mse_loss, consistency_loss, flow_point_matching_loss, point_matching_loss
 from ..networks import PointNet2Segmentation
 from ..svd import weighted_procrustes
 from .base import Policy, register_method
@@ -20,7 +25,7 @@ from .base import Policy, register_method
 @register_method("toolflownet")
 class ToolFlowNetPolicy(Policy):
     segmentation = True
-    losses = ("pm", "mse")
+    losses = ("pm", "mse", "pm_before_svd")
 
     def __init__(self, cfg, spec):
         super().__init__(cfg, spec)
@@ -40,6 +45,8 @@ class ToolFlowNetPolicy(Policy):
         pos, tool, s = batch["pos"], batch["tool"], self.cfg.target_scale
         if self.cfg.loss == "pm":
             main = point_matching_loss(pos, rot, t0, batch["rot_gt"], batch["t_gt"], tool, s)
+        elif self.cfg.loss == "pm_before_svd":
+            main = flow_point_matching_loss(flow, batch["flow"], tool)
         else:
             pred = motion_to_action(rot, t0, batch["pivot"]) * self.action_mask
             main = action_mse_loss(pred * s, batch["action"] * self.action_mask * s)
