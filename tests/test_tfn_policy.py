@@ -60,11 +60,24 @@ def test_toolflownet_act_recovers_action_about_pivot():
     np.testing.assert_allclose(policy6.act(obs), action, atol=2e-6)
 
 
-def test_directvector_act_gives_a_finite_action():
+@pytest.mark.parametrize("method", ["directvector", "densetransformation"])
+def test_vector_methods_act_gives_a_finite_action(method):
     rng = np.random.default_rng(1)
-    policy = build_policy(PolicyConfig(method="directvector", **SMALL), SPEC3)
+    policy = build_policy(PolicyConfig(method=method, **SMALL), SPEC3)
     a = policy.act(_obs(rng, [0, 0, 0]))
     assert a.shape == (3,) and np.isfinite(a).all()
+
+
+def test_dense_transformation_reads_its_action_at_the_pivot():
+    """The action is the network's output on a tool point inserted at the pivot: moving the pivot
+    (the cloud unchanged) changes the action, as the point it is read at moves."""
+    rng = np.random.default_rng(2)
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(method="densetransformation", dropout=0.0, **SMALL), SPEC3)
+    obs = _obs(rng, [0.3, 0.2, 0.1])
+    a = policy.act(obs)
+    b = policy.act({**obs, "pivot": np.array([0.35, 0.25, 0.1], np.float32)})
+    assert not np.allclose(a, b)
 
 
 @pytest.mark.parametrize("bad, match", [("classes", "classes must lie"), ("no_pivot", "lacks 'pivot'")])
@@ -84,7 +97,7 @@ def test_unknown_method_raises():
         build_policy(PolicyConfig(method="nope"), SPEC3)
 
 
-@pytest.mark.parametrize("method", ["toolflownet", "directvector"])
+@pytest.mark.parametrize("method", ["toolflownet", "directvector", "densetransformation"])
 def test_unknown_loss_raises(method):
     with pytest.raises(ValueError, match=rf"{method} loss must be one of \['.*'\], got 'l1'"):
         build_policy(PolicyConfig(method=method, loss="l1", **SMALL), SPEC3)
@@ -208,7 +221,9 @@ def _config_policy(name: str) -> PolicyConfig:
 
 @pytest.mark.parametrize("name", ["pour3d_toolflownet_cpu", "pour3d_toolflownet-noskip_cpu",
                                   "pour3d_toolflownet-mseaftersvd_cpu", "pour3d_toolflownet-pmbeforesvd_cpu",
-                                  "pour3d_toolflownet-noconsistency_cpu", "pour3d_directvector_cpu"])
+                                  "pour3d_toolflownet-noconsistency_cpu", "pour3d_directvector_cpu",
+                                  "pour3d_directvector-pm_cpu", "pour3d_densetransformation_cpu",
+                                  "pour3d_densetransformation-pm_cpu"])
 def test_each_method_and_ablation_learns(tmp_path, name):
     """Each Table 1 row we ship trains: 60 Adam steps on four clouds with known rigid motions
     take its loss below half its starting value (the starting loss of a random network is of the

@@ -140,7 +140,8 @@ class Workspace:
                     mod.compile(dynamic=True)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
         self.dataset = FlowDataset(self.demos, cfg.policy.max_points, cfg.policy.target_scale,
-                                   cfg.policy.hierarchy if cfg.train.cache_plans else None,
+                                   cfg.policy.hierarchy if cfg.train.cache_plans and self.policy.uses_cached_plan
+                                   else None,
                                    self.policy.segmentation, episodes=range(cfg.data.num_demos))
         self.eval_seeds = list(range(cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.episodes))
         overlap = set(self.eval_seeds) & set(self.demos.seeds[:cfg.data.num_demos])

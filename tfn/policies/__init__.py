@@ -1,5 +1,6 @@
 """Policies (methods) by name; importing this package registers the built-in ones."""
 from .base import METHODS, Policy, PolicyConfig, TaskSpec, register_method
+from .dense_transformation import DenseTransformationPolicy
 from .direct_vector import DirectVectorPolicy
 from .toolflownet import ToolFlowNetPolicy
 
@@ -11,4 +12,4 @@ def build_policy(cfg: PolicyConfig, spec: TaskSpec) -> Policy:
 
 
 __all__ = ["METHODS", "Policy", "PolicyConfig", "TaskSpec", "register_method", "build_policy",
-           "ToolFlowNetPolicy", "DirectVectorPolicy"]
+           "ToolFlowNetPolicy", "DirectVectorPolicy", "DenseTransformationPolicy"]

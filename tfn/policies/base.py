@@ -72,6 +72,7 @@ class Policy(nn.Module):
 
     method_name = "?"
     segmentation = True   # whether the network needs the feature propagation part of the plan
+    uses_cached_plan = True   # False: run_net changes the cloud, so a dataset's cached plan would not fit
     losses: tuple = ()    # the values cfg.loss may take for this method
 
     def __init__(self, cfg: PolicyConfig, spec: TaskSpec):

@@ -18,8 +18,12 @@ class DirectVectorPolicy(Policy):
 
     def __init__(self, cfg, spec):
         super().__init__(cfg, spec)
-        self.net = PointNet2Classification(self.num_classes, 6, cfg.hierarchy, cfg.dropout)
+        self.net = self.build_net(cfg)
         self.set_compute_dtype()
+
+    def build_net(self, cfg):
+        """The network whose run_net output (B, 6) is the scaled action."""
+        return PointNet2Classification(self.num_classes, 6, cfg.hierarchy, cfg.dropout)
 
     def compute_loss(self, batch):
         s = self.cfg.target_scale
