@@ -312,10 +312,12 @@ class Workspace:
 
 
 def run_all_seeds(cfg: Config) -> dict:
-    """The protocol's aggregate: one run per seed in protocol_seeds (run_dir/seed_<k>); per
-    evaluation epoch the success is averaged over seeds, and the best and mean of that curve are
-    reported (paper Appendix B.2), with the standard error of the per-seed best."""
+    """The protocol's aggregate: one run per seed in protocol_seeds (run_dir/seed_<k>) and the
+    paper's statistic over them (tfn.stats.protocol_statistic: the best epoch of the mean success
+    curve, its standard error over seeds, normalized by the demonstrator, and the mean over epochs)."""
     import copy
+
+    from .stats import protocol_statistic
 
     runs = []
     for seed in cfg.protocol_seeds:
@@ -323,19 +325,14 @@ def run_all_seeds(cfg: Config) -> dict:
         one.train.seed = int(seed)
         one.run_dir = os.path.join(cfg.run_dir, f"seed_{seed}")
         runs.append(Workspace(one).run())
-    epochs = sorted({e["epoch"] for r in runs for e in r["evaluations"]})
-    curve = [float(np.mean([next(e["success"] for e in r["evaluations"] if e["epoch"] == ep) for r in runs]))
-             for ep in epochs]
-    demo = runs[0]["demonstrator_success"]
+    stat = protocol_statistic(runs)
+    demo = stat["demonstrator_success"]
     norm = (lambda x: x / demo if demo else None)
-    per_seed_best = [r["best_success"] for r in runs]
-    stderr = float(np.std(per_seed_best, ddof=1) / np.sqrt(len(runs))) if len(runs) > 1 else 0.0
-    summary = {"protocol": cfg.protocol, "task": cfg.task, "method": cfg.policy.method,
-               "seeds": list(cfg.protocol_seeds), "eval_epochs": epochs, "success_curve": curve,
-               "demonstrator_success": demo, "best_success": max(curve), "best_normalized_success": norm(max(curve)),
-               "mean_success": float(np.mean(curve)), "mean_normalized_success": norm(float(np.mean(curve))),
-               "per_seed_best_success": per_seed_best, "best_success_stderr": stderr,
-               "runs": [r["run_dir"] for r in runs]}
+    summary = {"protocol": cfg.protocol, "task": cfg.task, "method": cfg.policy.method, **stat,
+               "seeds": list(cfg.protocol_seeds), "best_normalized_success": stat["normalized_success"],
+               "mean_success": float(np.mean(stat["success_curve"])),
+               "mean_normalized_success": norm(float(np.mean(stat["success_curve"]))),
+               "per_seed_best_success": [r["best_success"] for r in runs], "runs": [r["run_dir"] for r in runs]}
     write_json(os.path.join(cfg.run_dir, "summary.json"), summary, indent=1)
     return summary
 

@@ -1,0 +1,67 @@
+"""tfn.stats / tfn.table: the paper's statistic over seeds and the Table 1 layout."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tfn import stats, table
+
+
+def _summary(task, run_dir, method, seed, successes, demo=0.8, episodes=25, protocol="cpu"):
+    return {"task": task, "method": method, "protocol": protocol, "train_seed": seed, "run_dir": run_dir,
+            "demonstrator_success": demo,
+            "evaluations": [{"epoch": 5 * (i + 1), "success": s, "episodes": episodes} for i, s in enumerate(successes)]}
+
+
+def test_the_statistic_is_the_best_epoch_of_the_mean_curve():
+    """Seeds 0.2/0.6/0.4, 0.4/0.4/0.8, 0.6/0.8/0.6 per epoch: mean curve 0.4, 0.6, 0.6; the first
+    best epoch is 10 (not each seed's own best), its standard error over seeds is that of
+    0.6, 0.4, 0.8, and everything is divided by the demonstrator's 0.8."""
+    runs = [_summary("T", f"r/seed_{k}", "m", k, s) for k, s in
+            enumerate([[0.2, 0.6, 0.4], [0.4, 0.4, 0.8], [0.6, 0.8, 0.6]])]
+    out = stats.protocol_statistic(runs)
+    assert out["eval_epochs"] == [5, 10, 15] and out["best_epoch"] == 10
+    np.testing.assert_allclose(out["success_curve"], [0.4, 0.6, 0.6])
+    assert out["best_success"] == pytest.approx(0.6)
+    assert out["best_success_stderr"] == pytest.approx(np.std([0.6, 0.4, 0.8], ddof=1) / math.sqrt(3))
+    assert out["normalized_success"] == pytest.approx(0.75)
+    assert out["stderr"] == pytest.approx(out["best_success_stderr"] / 0.8)
+    assert out["mean_over_epochs"] == pytest.approx(np.mean([0.4, 0.6, 0.6]) / 0.8)
+
+
+@pytest.mark.parametrize("runs, message", [
+    ([], "at least one run"),
+    ([_summary("T", "a", "m", 0, [0.5]), {**_summary("T", "b", "m", 1, [0.5]), "evaluations": [{"epoch": 7, "success": 1}]}],
+     "no evaluation epoch in common"),
+    ([_summary("T", "a", "m", 0, [0.5]), _summary("T", "b", "m", 1, [0.5], demo=0.6)], "different demonstrator"),
+])
+def test_runs_that_cannot_be_combined_are_refused(runs, message):
+    with pytest.raises(ValueError, match=message):
+        stats.protocol_statistic(runs)
+
+
+def test_table_groups_cells_by_task_row_and_protocol(tmp_path, capsys):
+    for task, tag in (("PourWater-3D", "pour3d"), ("PourWater-6D", "pour6d")):
+        for method, base in (("toolflownet", 0.6), ("toolflownet-noskip", 0.2), ("directvector", 0.4)):
+            for seed in range(2):
+                d = tmp_path / f"{tag}_{method}_cpu" / f"seed_{seed}"
+                d.mkdir(parents=True)
+                s = _summary(task, str(d), method.split("-")[0], seed, [base, base + 0.1 * seed])
+                (d / "summary.json").write_text(json.dumps(s))
+    assert table.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    cells = json.loads((tmp_path / "out" / "table.json").read_text())
+    assert len(cells) == 6
+    for cell in cells:
+        assert set(cell) >= {"task", "method", "protocol", "seeds", "episodes", "normalized_success", "stderr",
+                             "mean_over_epochs"} and cell["seeds"] == [0, 1] and cell["episodes"] == 25
+    tfn = next(c for c in cells if c["method"] == "toolflownet" and c["task"] == "PourWater-3D")
+    assert tfn["normalized_success"] == pytest.approx(0.65 / 0.8)      # epoch 10: mean of 0.6 and 0.7
+    md = (tmp_path / "out" / "table.md").read_text()
+    assert "| toolflownet-noskip |" in md and "PourWater-6D" in md
+
+
+def test_table_of_an_empty_folder_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        table.main([str(tmp_path)])
+    assert e.value.code == 2 and "no run summaries" in capsys.readouterr().err
