@@ -23,6 +23,7 @@ train:
   batch_size: 24
   lr: 1.0e-4
   seed: 0
+  device: auto               # CUDA when present: the paper protocol is a GPU job; it runs on a CPU too
 eval:
   every_epochs: 25
   episodes: 25

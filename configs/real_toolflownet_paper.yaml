@@ -15,6 +15,7 @@ data:
   num_demos: 25                  # converted recordings in data/real
   generator: recorded            # never generated: a missing dataset is an error that says how to make it
 train:
+  device: auto                   # CUDA when present
   epochs: 500
   batch_size: 24
 eval:

@@ -219,6 +219,7 @@ def test_checkpoint_loader_survives_random_and_truncated_bytes(tmp_path, trained
     ("policy.dropout=1.0", "'policy.dropout'"),
     ("policy.neighbors1=300", "'policy.neighbors1' must be in \\[1, 255\\]"),
     ("train.lr=nan", "'train.lr'"),
+    ("train.device=tpu", "'train.device' must be 'cpu', 'cuda' or 'auto'"),
 ])
 def test_config_values_are_checked_when_loaded(override, message):
     """Values out of range fail at load with the key and the value, before any work."""
@@ -287,6 +288,7 @@ def test_shipped_configs_load_and_name_their_protocol():
         assert cfg.policy.method == method and cfg.protocol == protocol and cfg.task == "PourWater-3D"
         assert cfg.run_dir.endswith(os.path.basename(path)[:-5]), path
         if protocol == "paper":
+            assert cfg.train.device == "auto"
             assert (cfg.policy.max_points, cfg.policy.neighbors1, cfg.train.epochs) == (2000, 64, 500)
             assert (cfg.eval.every_epochs, cfg.eval.episodes, len(cfg.protocol_seeds)) == (25, 25, 5)
 

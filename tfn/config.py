@@ -36,7 +36,7 @@ class TrainConfig:
     cache_plans: bool = True             # cache sampling/neighbour indices per sample (same result)
     compile: bool = False                # torch.compile the MLPs (experimental: slower here, 20-50 s warm-up)
     threads: int = 0                     # torch threads (0: torch's default)
-    device: str = "cpu"                  # "cpu" or "cuda" (the paper protocol is a GPU job)
+    device: str = "cpu"                  # "cpu", "cuda", or "auto": CUDA when present (the paper protocol)
     progress: bool = True                # tqdm bars on stderr
 
 
@@ -94,6 +94,8 @@ def config_from_dict(values: dict) -> Config:
     if cfg.policy.precision not in PRECISIONS:
         raise ValueError(f"config key 'policy.precision' must be one of {list(PRECISIONS)}, "
                          f"got {cfg.policy.precision!r}")
+    if cfg.train.device not in ("cpu", "cuda", "auto"):
+        raise ValueError(f"config key 'train.device' must be 'cpu', 'cuda' or 'auto', got {cfg.train.device!r}")
     if cfg.protocol not in ("paper", "cpu", "test"):
         raise ValueError(f"protocol must be 'paper', 'cpu' or 'test', got {cfg.protocol!r}")
     return cfg

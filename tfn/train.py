@@ -101,6 +101,15 @@ def read_json(path: str):
         raise ValueError(f"{path}: not valid JSON ({e}); delete it to have it rewritten") from None
 
 
+def resolve_device(name: str) -> torch.device:
+    """"auto" -> CUDA when torch sees a GPU, else the CPU; "cuda" without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("train.device is 'cuda' but torch sees no CUDA device (use 'auto' or 'cpu')")
+    return torch.device(name)
+
+
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -131,7 +140,7 @@ class Workspace:
         self.demos = ensure_dataset(cfg)
         _seed_everything(cfg.train.seed)     # after generation: same init whether or not it ran
         self.spec = TaskSpec(cfg.task, list(self.demos.class_names), list(self.demos.action_dims))
-        self.device = torch.device(cfg.train.device)
+        self.device = resolve_device(cfg.train.device)
         self.policy = build_policy(cfg.policy, self.spec).to(self.device)
         self.policy.set_compute_dtype(self.device)
         if cfg.train.compile:
