@@ -16,6 +16,12 @@ import numpy as np
 from .configtools import build
 
 
+KERNEL_RADIUS_FACTOR_MAX = 3.5
+"""Largest kernel_radius_factor the ghost-fluid density is exact for: it sums the lattice planes at
+(k + 1/2) spacings behind a surface for k = 0, 1, 2 (fluidsim.boundary), all planes within h while
+h <= 3.5 spacings."""
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator settings. Lengths in metres, times in seconds, world frame y-up, floor at y = 0."""
@@ -25,7 +31,11 @@ class SimConfig:
     spacing: float = 0.01815
     """Rest distance between particles (m); FleX radius 0.033 x 0.55."""
     kernel_radius_factor: float = 1.0 / 0.55
-    """Kernel support h divided by the spacing (h = 0.033 m at the defaults, FleX's radius)."""
+    """Kernel support h divided by the spacing (h = 0.033 m at the defaults, FleX's radius); in
+    (1, 3.5]. Above 1 so that the rest lattice has neighbours within h (the lattice gradient sum,
+    which scales epsilon and s_corr, is zero otherwise); at most 3.5 because the ghost-fluid density
+    (`Boundary.ghost_density`) sums the three lattice planes at 0.5, 1.5 and 2.5 spacings behind a
+    surface, which is every plane within h only while the fourth, at 3.5 spacings, is beyond it."""
     dt: float = 0.01
     """Inner step (s): one `World.step()`; tool poses are set once per inner step."""
     substeps: int = 2
@@ -97,6 +107,11 @@ class SimConfig:
         if not (isinstance(self.serial_max_particles, int) and self.serial_max_particles >= 0):
             raise ValueError(f"SimConfig.serial_max_particles must be a non-negative integer, "
                              f"got {self.serial_max_particles!r}")
+        if not (1.0 < self.kernel_radius_factor <= KERNEL_RADIUS_FACTOR_MAX):
+            raise ValueError(f"SimConfig.kernel_radius_factor must lie in (1, {KERNEL_RADIUS_FACTOR_MAX}], got "
+                             f"{self.kernel_radius_factor!r}: at 1 or less the rest lattice has no neighbour "
+                             f"within h; above {KERNEL_RADIUS_FACTOR_MAX} the ghost-fluid wall density's three "
+                             "lattice planes (at 0.5, 1.5, 2.5 spacings) miss planes within h")
         if self.scorr_n > 15:
             raise ValueError(f"SimConfig.scorr_n must be at most 15, got {self.scorr_n}")
         for name in ("relaxation", "scorr_k", "xsph_viscosity", "vorticity_epsilon", "cohesion",

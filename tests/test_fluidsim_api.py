@@ -36,6 +36,23 @@ def test_config_rejects_bad_values_by_name(bad):
         SimConfig(**bad)
 
 
+@pytest.mark.parametrize("factor", [1.0, 0.9, 3.6, 5.0])
+def test_config_bounds_the_kernel_radius_factor(factor):
+    """The ghost-fluid wall density sums three lattice planes behind a surface (at 0.5, 1.5 and 2.5
+    spacings): exact only while h <= 3.5 spacings; at h <= 1 spacing the rest lattice has no
+    neighbour within h. Outside (1, 3.5] the config refuses the factor and names the limit."""
+    with pytest.raises(ValueError, match=r"kernel_radius_factor must lie in \(1, 3.5\]"):
+        SimConfig(kernel_radius_factor=factor)
+
+
+@pytest.mark.parametrize("factor", [1.05, 3.5])
+def test_kernel_radius_factor_at_the_bounds_is_accepted(factor):
+    """Just inside the bounds the derived constants (epsilon, s_corr strength, the ghost-fluid
+    scale) are finite and positive."""
+    d = SimConfig(kernel_radius_factor=factor).derived()
+    assert all(math.isfinite(v) and v > 0 for v in (d.epsilon, d.scorr_strength, d.boundary_scale))
+
+
 @pytest.mark.parametrize("build, name", [(lambda: SimConfig.from_dict({"spacng": 0.01}), "spacng"),
                                          (lambda: SimConfig().replace(iterationz=3), "iterationz")],
                          ids=["from_dict", "replace"])

@@ -135,7 +135,8 @@ def _submerged_fraction(world, n, center, radius, tank_inner, floor):
 def test_ball_floats_at_archimedes_depth(world, ratio):
     """A ball (radius 0.03 m) of density ratio rho comes to rest with a submerged volume fraction
     within 0.1 of rho (the issue's bound; the fluid's surface is only defined to about a particle
-    spacing, which is 0.3 of this ball's diameter)."""
+    spacing, which is 0.3 of this ball's diameter), its speed below 0.05 m/s (settled, not passing
+    through the floating depth)."""
     radius = 0.03
     _, n = settled_tank(world, inner=0.25, layers=7, steps=0, ball=(radius, ratio, (0.0, 0.22, 0.0)))
     for _ in range(300):
@@ -145,7 +146,7 @@ def test_ball_floats_at_archimedes_depth(world, ratio):
         for _ in range(10):
             world.step()
         fracs.append(_submerged_fraction(world, n, world.ball_position(), radius, 0.25, 0.02))
-    assert abs(np.mean(world.ball_velocity())) < 0.05
+    assert np.linalg.norm(world.ball_velocity()) < 0.05  # at rest: the speed, not a mean of signed components
     assert abs(np.mean(fracs) - ratio) < 0.1, (ratio, np.mean(fracs))
 
 

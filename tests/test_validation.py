@@ -1,0 +1,163 @@
+"""Physics against experiments (tools.validate): the dam break against Martin and Moyce (1952),
+water at rest, Archimedes, at coarse sizes; the full study is `slow`.
+
+Two kinds of test. Where the simulator meets issue 19's goal, the test holds it there. Where it
+does not yet, the goal's own tolerance is asserted under `xfail(strict=True)` with the measured
+figure in the reason, so that the test flips to a failure (XPASS) the day a fix reaches the goal,
+and the marker must then go; a companion test pins today's figure with a margin so that a
+regression is caught meanwhile. World frame y-up, metres, seconds, floor y = 0.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from tools.validate import archimedes, cli, dambreak, tank
+
+
+@pytest.fixture(scope="module")
+def slab():
+    """The slab dam break (8 layers, column side 0.29 m = 16 spacings) at the tasks' default
+    spacing, to T = 3.4: 2048 particles, about 15 s."""
+    return dambreak.run()
+
+
+@pytest.fixture(scope="module")
+def water_at_rest():
+    """The issue's case, watched for less: water 0.2 m (11 layers) deep in the 0.3 m square tank
+    (0.29 m: whole spacings), settled 2 s and watched 0.5 s more (2816 particles, about 10 s).
+    Shallower water would not do: the residual compression grows with depth (under 0.5% at 0.13 m)."""
+    return tank.hydrostatics(fill=0.2, settle=2.0, watch=0.5)
+
+
+def test_dambreak_front_today(slab):
+    """Today's front against Martin and Moyce's square column (measured: max |error| 11.1% at
+    T = 1.19, where the simulated front leads, mean 4.7%, -4 to -6% behind at T ~ 3): held to
+    max 15%, mean 7%, and still behind at T ~ 3. The margins (4 and 2 points) are above the
+    figures' change with one more solver iteration (about 1 point, docs/validation/README.md), so
+    they fail on a real regression, not on a reordering. Against Koshizuka and Oka's experiment
+    (measured 7.1%) the same 15%. No particle is lost."""
+    mm, ko = slab["martin_moyce_1952"], slab["koshizuka_oka_1996"]
+    assert slab["particles_kept"]
+    assert mm["max_rel_err"] < 0.15, mm["rel_err"]
+    assert mm["mean_rel_err"] < 0.07, mm["rel_err"]
+    assert mm["rel_err_T3"] < 0.0, mm["rel_err"]
+    assert ko["max_rel_err"] < 0.15, ko["rel_err"]
+    assert np.all(np.diff(slab["Z"]) >= -1e-6)   # the front never recedes before it reaches the end wall
+
+
+@pytest.mark.xfail(strict=True, reason="issue 19 goal not met: the front's max error against Martin & Moyce is "
+                                       "11.1% (leads by 9-11% at T = 0.84-1.43, lags 4-6% at T = 2.8-3.1)")
+def test_dambreak_front_within_5_percent_of_martin_moyce(slab):
+    """Issue 19's goal: the front within 5% of Martin and Moyce at every measured T in [0.4, 3.3]
+    at the tasks' default spacing (5% of Z ~ 3 is 0.15 a = 2.4 spacings: resolved)."""
+    assert slab["martin_moyce_1952"]["max_rel_err"] <= 0.05, slab["martin_moyce_1952"]["rel_err"]
+
+
+def test_water_at_rest_today(water_at_rest):
+    """Today's water at rest: interior density within 1.5% of rest (the existing tank test's bound;
+    4 iterations leave a residual compression), the particle count kept, the centre of mass
+    still within 1 mm (0.05 spacing) over the last 0.5 s, and the largest speed under 0.2 m/s (a
+    drop from 2 mm, not a flow)."""
+    r = water_at_rest
+    assert r["particles_kept"]
+    assert r["density_err"] < 0.015, r["density_mean"]
+    assert r["com_drift_m"] < 1e-3, r["com_drift_m"]
+    assert r["max_speed_end"] < 0.2, r["max_speed_end"]
+    assert r["profile"][-1, 1] > r["profile"][0, 1]   # denser at depth: hydrostatic compression, not noise
+
+
+@pytest.mark.xfail(strict=True, reason="issue 19 goal not met: interior density 0.73% above rest (4 solver "
+                                       "iterations; 8 give 0.35%, 16 give 0.15%)")
+def test_interior_density_within_half_a_percent(water_at_rest):
+    """Issue 19's goal: mean interior density within 0.5% of rest."""
+    assert water_at_rest["density_err"] <= 0.005, water_at_rest["density_mean"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 19 goal not met: particles deep in the tank still move at up to "
+                                       "0.11-0.12 m/s after 2 s of settling (never below 0.01 m/s within 4 s)")
+def test_water_comes_to_rest_within_2_s(water_at_rest):
+    """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on."""
+    r = water_at_rest
+    assert r["rest_time_s"] is not None and r["rest_time_s"] <= 2.0, (r["max_speed_at_settle"], r["max_speed_end"])
+
+
+@pytest.mark.parametrize("ratio, radius", [(0.2, 0.03), (0.9, 0.045)])
+def test_archimedes_at_the_range_ends(ratio, radius):
+    """A ball at the ends of the study's range (density ratios 0.2 and 0.9, radii 3 and 4.5 cm)
+    floats with its submerged fraction within 0.1 of its density ratio (the physics tests' bound:
+    the surface is defined to about a spacing, 0.2-0.3 of these balls' diameters; measured
+    0.024 and 0.002) and at rest (speed under 0.05 m/s)."""
+    r = archimedes.run(ratio, radius)
+    assert r["particles_kept"]
+    assert abs(r["fraction"] - ratio) < 0.1, r["fraction"]
+    assert r["speed"] < 0.05, r["speed"]
+
+
+def test_cli_json_repeats_the_run(slab, capsys):
+    """`python -m tools.validate --cases dambreak --json` ends with one JSON line whose front error
+    is the fixture's, bit for bit (same scene, same seedless lattice start: deterministic)."""
+    assert cli.main(["--cases", "dambreak", "--json"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    figures = json.loads(line)
+    assert figures["dambreak_front_max_rel_err"] == slab["martin_moyce_1952"]["max_rel_err"]
+    assert figures["dambreak_particles_kept"] is True
+
+
+_BAD = {
+    # case: (call, the limit its message names)
+    "dambreak_coarse": (lambda: dambreak.run(spacing=0.29 / 4), "side / spacing = 4[.0-9]* is outside the supported range \\[6, 32\\]"),
+    "dambreak_long": (lambda: dambreak.run(t_max=5.0), "duration T = t sqrt\\(2g/a\\) = 5 is outside"),
+    "dambreak_width": (lambda: dambreak.run(width="wide"), "width must be 'slab' or '3d'"),
+    "dambreak_side": (lambda: dambreak.run(side=2.0), "side \\(m\\) = 2 is outside"),
+    "hydro_deep": (lambda: tank.hydrostatics(fill=0.34), "fill depth \\(m\\) = 0.34 is outside"),
+    "hydro_long": (lambda: tank.hydrostatics(settle=9.0, watch=5.0), "settle \\+ watch \\(s\\) = 14 is outside"),
+    "hydro_coarse": (lambda: tank.hydrostatics(spacing=0.05), "fill depth / spacing = 4 is outside"),
+    "slosh_tilt": (lambda: tank.slosh(tilt=0.1), "tilt \\(m\\) = 0.1 is outside"),
+    "ball_ratio": (lambda: archimedes.run(1.5, 0.03), "density ratio = 1.5 is outside"),
+    "ball_small": (lambda: archimedes.run(0.5, 0.005), "radius / spacing = 0.2755 is outside"),
+    "override_owned": (lambda: dambreak.run(overrides={"spacing": 0.02}), "may not set \\['spacing'\\]"),
+}
+
+
+@pytest.mark.parametrize("case", list(_BAD))
+def test_cases_refuse_what_they_do_not_support(case):
+    """A case given a spacing, domain or duration outside what it supports raises before building
+    anything, naming the limit and why."""
+    call, message = _BAD[case]
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_cli_refuses_unknown_cases_and_overrides(capsys):
+    """An unknown case or SimConfig key is refused before any case runs (argparse's exit 2)."""
+    for argv in (["--cases", "dambrake"], ["--set", "iteratons=8"]):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(argv)
+        assert exc.value.code == 2
+    assert "iteratons" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_full_study(tmp_path, capsys):
+    """The whole study with its plots (about 3 minutes): every JSON figure the docs quote, no
+    particle lost anywhere, the 3D column's front as close to the measurements as the slab's (the
+    world box's side walls are frictionless ghost fluid: within 3 points), Archimedes within 0.05
+    over every ratio and both radii, the resolution study's error no worse at the finest spacing
+    than at the coarsest, the sloshing period within 20% of linear theory, and the front in a tank
+    built of a tool (with friction) behind the world box's by more than 10 points at T ~ 3."""
+    assert cli.main(["--json", "--plots", str(tmp_path)]) == 0
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("dambreak_front_max_rel_err", "hydro_density_err", "rest_time_s", "dambreak3d_front_max_rel_err",
+                "resolution_front_max_rel_err", "archimedes_max_abs_err", "slosh_period_rel_err", "com_drift_m"):
+        assert key in figures, key
+    assert all(figures[k] for k in figures if k.endswith("particles_kept"))
+    assert abs(figures["dambreak3d_front_max_rel_err"] - figures["dambreak_front_max_rel_err"]) < 0.03
+    assert figures["archimedes_max_abs_err"] < 0.05
+    errs = figures["resolution_front_mean_rel_err"]
+    assert errs[-1] <= errs[0], errs
+    assert abs(figures["slosh_period_rel_err"]) < 0.2
+    # the tank as a tool: its floor's friction (SimConfig.friction = 0.2) holds the front back far
+    # more than the frictionless world box (measured -24% against -4% at T ~ 3)
+    assert figures["dambreak_tool_front_rel_err_T3"] < figures["dambreak_front_rel_err_T3"] - 0.1
+    assert len(list(tmp_path.glob("*.png"))) == 8
