@@ -237,13 +237,9 @@ class MeshSDF(Shape):
             values = np.load(path)
             if values.shape == tuple(self.dims):
                 return values
-        import trimesh
-
         axes = [self.origin[i] + np.arange(self.dims[i]) * self.voxel_size for i in range(3)]
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        # trimesh: positive inside; ours: negative inside.
-        values = -trimesh.proximity.signed_distance(self.mesh, pts).reshape(tuple(self.dims))
-        values = values.astype(np.float32)
+        values = mesh_signed_distance(self.mesh, pts).reshape(tuple(self.dims)).astype(np.float32)
         os.makedirs(cache_dir, exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp.npy"
         np.save(tmp, values)
@@ -277,3 +273,104 @@ class MeshSDF(Shape):
         n = max(64, int(self.mesh.area / spacing ** 2))
         pts, _ = __import__("trimesh").sample.sample_surface_even(self.mesh, n, seed=0)
         return np.concatenate([np.asarray(pts), self.mesh.vertices])
+
+
+# --- exact signed distance to a watertight triangle mesh ------------------------------------------
+def _closest_on_triangles(p, a, b, c):
+    """Closest points of (N, 3) points p on triangles (N, 3) a, b, c (Ericson, Real-Time Collision
+    Detection 5.1.5), and the feature each lies on: 0 face, 1..3 vertex a/b/c, 4 edge ab, 5 bc, 6 ca."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v_face, w_face = vb / denom, vc / denom
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    out = a + v_face[:, None] * ab + w_face[:, None] * ac
+    feature = np.zeros(len(p), np.int8)
+    # the Voronoi regions, tested in Ericson's order; later assignments only where none matched yet
+    cases = [
+        ((d1 <= 0) & (d2 <= 0), a, 1),
+        ((d3 >= 0) & (d4 <= d3), b, 2),
+        ((d6 >= 0) & (d5 <= d6), c, 3),
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + t_ab[:, None] * ab, 4),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + t_ac[:, None] * ac, 6),
+        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), b + t_bc[:, None] * (c - b), 5),
+    ]
+    done = np.zeros(len(p), bool)
+    for mask, point, code in cases:
+        m = mask & ~done
+        out[m] = point[m]
+        feature[m] = code
+        done |= m
+    return out, feature
+
+
+def mesh_signed_distance(mesh, points, k: int = 24, chunk: int = 20000) -> np.ndarray:
+    """Exact signed distance (m, negative inside, our convention) of (N, 3) points to a watertight
+    trimesh mesh: the closest point over the k triangles with the nearest centroids (a point whose
+    nearest found triangle is not provably the closest one is checked against every triangle), the
+    sign from the angle-weighted pseudo-normal of the closest feature (Baerentzen and Aanaes 2005:
+    exact for a closed, consistently oriented mesh). Much faster than trimesh.proximity's
+    ray-cast sign; tests compare the two."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, float).reshape(-1, 3)
+    tri = np.asarray(mesh.triangles, float)                         # (F, 3, 3)
+    normals = np.asarray(mesh.face_normals, float)
+    faces = np.asarray(mesh.faces)
+    vertex_n = np.zeros((len(mesh.vertices), 3))
+    np.add.at(vertex_n, faces, np.asarray(mesh.face_angles)[:, :, None] * normals[:, None, :])
+    edge_of = np.asarray(mesh.faces_unique_edges)                    # (F, 3): edges ab, bc, ca
+    edge_n = np.zeros((len(mesh.edges_unique), 3))
+    np.add.at(edge_n, edge_of, np.repeat(normals[:, None, :], 3, axis=1))
+    centroids = tri.mean(axis=1)
+    reach = float(np.max(np.linalg.norm(tri - centroids[:, None, :], axis=2)))
+    tree = cKDTree(centroids)
+    out = np.empty(len(pts))
+    for s in range(0, len(pts), chunk):
+        p = pts[s:s + chunk]
+        best_d = np.full(len(p), np.inf)
+        best = np.zeros((len(p), 3))
+        best_f = np.zeros(len(p), np.int64)
+        best_feat = np.zeros(len(p), np.int8)
+        todo = np.arange(len(p))
+        # k nearest centroids, k growing for the points whose closest triangle is not yet proven:
+        # a triangle whose centroid is farther than the k-th one lies at least (that - reach) away
+        for kk in (k, 8 * k, 64 * k, len(tri)):
+            kk = min(kk, len(tri))
+            dk, cand = tree.query(p[todo], k=kk)
+            cand, dk = cand.reshape(len(todo), kk), dk.reshape(len(todo), kk)[:, -1]
+            for lo in range(0, len(todo), max(1, 400000 // kk)):      # (points x kk) pairs at once
+                sub, f = todo[lo:lo + 400000 // kk], cand[lo:lo + 400000 // kk]
+                pp = np.repeat(p[sub], kk, axis=0)
+                q, feat = _closest_on_triangles(pp, tri[f.ravel(), 0], tri[f.ravel(), 1], tri[f.ravel(), 2])
+                d = np.linalg.norm(pp - q, axis=1).reshape(len(sub), kk)
+                j = np.argmin(d, axis=1)
+                row = np.arange(len(sub))
+                dj = d[row, j]
+                better = dj < best_d[sub]
+                idx, pick = sub[better], row[better] * kk + j[better]
+                best_d[idx], best[idx] = dj[better], q[pick]
+                best_f[idx], best_feat[idx] = f.ravel()[pick], feat[pick]
+            if kk == len(tri):
+                break
+            todo = todo[best_d[todo] > dk - reach]
+            if not len(todo):
+                break
+        pseudo = normals[best_f].copy()
+        for code, corner in ((1, 0), (2, 1), (3, 2)):
+            m = best_feat == code
+            pseudo[m] = vertex_n[faces[best_f[m], corner]]
+        for code, edge in ((4, 0), (5, 1), (6, 2)):
+            m = best_feat == code
+            pseudo[m] = edge_n[edge_of[best_f[m], edge]]
+        inside = np.einsum("ij,ij->i", p - best, pseudo) < 0
+        out[s:s + chunk] = np.where(inside, -best_d, best_d)
+    return out

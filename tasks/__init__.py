@@ -1,4 +1,4 @@
-"""Tasks built on fluidsim: PourWater (3D, 6D) now, ScoopBall next; registry, datasets.
+"""Tasks built on fluidsim: PourWater (3D, 6D) and ScoopBall (4D, 6D); registry, datasets.
 
 `tasks.make(name, **overrides)` builds a task env from its YAML config in configs/tasks/ with
 overrides merged in (unknown keys raise, listing the valid ones). Every task is also registered
@@ -20,6 +20,8 @@ from .config import load_yaml_config
 TASKS: dict[str, str] = {
     "PourWater-3D": "pourwater_3d.yaml",
     "PourWater-6D": "pourwater_6d.yaml",
+    "ScoopBall-4D": "scoopball_4d.yaml",
+    "ScoopBall-6D": "scoopball_6d.yaml",
 }
 NON_CONFIG_KWARGS = ("render_mode",)
 

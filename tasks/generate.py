@@ -16,8 +16,11 @@ import time
 import numpy as np
 
 
-def record_episode(env, seed: int, on_frame=None) -> tuple[list[dict], dict]:
-    """One demonstrator rollout from `seed`; -> (per-step dicts of the dataset format, last info)."""
+def record_episode(env, seed: int, on_frame=None, stop_on_success: bool = False) -> tuple[list[dict], dict]:
+    """One demonstrator rollout from `seed`; -> (per-step dicts of the dataset format, last info).
+
+    stop_on_success: end the rollout at its first step whose info says success (for success
+    rates of tasks whose success, once reached, stays: the outcome is the full episode's)."""
     demo = env.unwrapped.demonstrator()
     obs, info = env.reset(seed=int(seed))
     if on_frame is not None:
@@ -29,7 +32,7 @@ def record_episode(env, seed: int, on_frame=None) -> tuple[list[dict], dict]:
         steps.append({"points": obs["points"], "classes": obs["classes"], "tool_pose": obs["tool_pose"],
                       "pivot": obs["pivot"], "state": obs["state"], "action": info["action_executed"],
                       "action_commanded": info["action_commanded"], "reward": reward})
-        obs, done = next_obs, terminated or truncated
+        obs, done = next_obs, terminated or truncated or (stop_on_success and bool(info["success"]))
         if on_frame is not None:
             on_frame(env.unwrapped.frame())
     return steps, info

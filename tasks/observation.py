@@ -16,8 +16,8 @@ from fluidsim.camera import Camera
 from fluidsim.pointcloud import CloudSpec, build_cloud
 from fluidsim.render import renderer_for
 
-OBSERVATION_KEYS = ("camera", "video_camera", "max_points", "water", "tool_mode", "allow_empty_tool", "images",
-                    "video_size")
+OBSERVATION_KEYS = ("camera", "video_camera", "max_points", "water", "water_occludes", "tool_mode",
+                    "allow_empty_tool", "images", "video_size")
 
 
 class CloudSpace(spaces.Space):
@@ -47,10 +47,12 @@ class CloudSpace(spaces.Space):
 
 
 def make_camera(cfg: dict, width: int | None = None, height: int | None = None) -> Camera:
-    """The task camera from its config: `look_at` or FleX `yaw`/`pitch` (rad), fov, size."""
+    """The task camera from its config: `look_at` (with an optional `up`, needed looking straight
+    down) or FleX `yaw`/`pitch` (rad), fov, size."""
     w, h = int(width or cfg["width"]), int(height or cfg["height"])
     if "look_at" in cfg:
-        return Camera(tuple(cfg["position"]), tuple(cfg["look_at"]), float(cfg["fov_y_deg"]), w, h)
+        return Camera(tuple(cfg["position"]), tuple(cfg["look_at"]), float(cfg["fov_y_deg"]), w, h,
+                      up=tuple(cfg.get("up", (0.0, 1.0, 0.0))))
     return Camera.from_angles(tuple(cfg["position"]), float(cfg["yaw"]), float(cfg["pitch"]),
                               float(cfg["fov_y_deg"]), w, h)
 
@@ -78,6 +80,7 @@ class Observer:
                               water_from_particles=(cfg["water"] == "particles" and water_id in objects),
                               tool_mode=cfg["tool_mode"], allow_empty_tool=bool(cfg["allow_empty_tool"]))
         self.images = bool(cfg["images"])
+        self.water_occludes = bool(cfg.get("water_occludes", True))
         self.state_size = state_size
         self.space = self._space()
 
@@ -98,7 +101,7 @@ class Observer:
     def observe(self, rng: np.random.Generator, tool_pose: np.ndarray, pivot: np.ndarray,
                 state: np.ndarray) -> tuple[dict, bool]:
         """(observation dict, tool_visible)."""
-        frame = self.renderer.render(self.camera, rgb=self.images)
+        frame = self._render_cloud_frame()
         cloud = build_cloud(frame, self.spec, rng, world=self.world)
         obs = {"points": cloud.points.astype(np.float32), "classes": cloud.classes.astype(np.int64),
                "tool_pose": np.asarray(tool_pose, np.float32), "pivot": np.asarray(pivot, np.float32),
@@ -107,6 +110,30 @@ class Observer:
             obs.update(rgb=frame.rgb, depth=frame.depth, seg=frame.ids)
         return obs, cloud.tool_visible
 
+    def _render_cloud_frame(self):
+        """The observation camera's frame; with `water_occludes: false` the water is left out of it
+        (the renderer is pointed at a view of the world without particles for this one frame), so
+        the cloud's objects are seen through the water, as in the paper's ScoopBall."""
+        self.renderer.world = self.world      # the renderer is shared by the Worlds of one capacity
+        if self.water_occludes:
+            return self.renderer.render(self.camera, rgb=self.images)
+        self.renderer.world = _WithoutWater(self.world)
+        try:
+            return self.renderer.render(self.camera, rgb=self.images)
+        finally:
+            self.renderer.world = self.world
+
     def video_frame(self) -> np.ndarray:
         """(S, S, 3) uint8 RGB of the video camera."""
+        self.renderer.world = self.world
         return self.renderer.render(self.video_camera, rgb=True).rgb
+
+
+class _WithoutWater:
+    """What `fluidsim.render.Renderer.render` reads of a World (its tools and particle count),
+    with no particles."""
+
+    num_particles = 0
+
+    def __init__(self, world) -> None:
+        self.tools = world.tools

@@ -117,6 +117,10 @@ class PourWater(ToolEnv):
     class_names = ("controlled_cup", "target_cup", "water")
     state_size = 22
     pivot_definition = "centre of the controlled cup's floor (its local origin)"
+    # the demo command line's per-episode measures (info key, label) and the one it averages
+    episode_report = (("fraction_in_target", "in_target"), ("fraction_in_cup", "in_cup"),
+                      ("fraction_spilled", "spilled"))
+    summary_mean = "fraction_in_target"
 
     def __init__(self, config: dict, render_mode: str | None = None):
         super().__init__(config, render_mode)

@@ -1,4 +1,4 @@
-"""`ToolEnv`: the framework every task is built on (PourWater now, ScoopBall next).
+"""`ToolEnv`: the framework every task is built on (PourWater, ScoopBall).
 
 A task is a subclass that supplies a scene sampler (`build_scene`), a success rule and dense
 reward (`measure`), a state vector (`state_vector`) and a scripted demonstrator
@@ -107,6 +107,10 @@ class ToolEnv(gym.Env):
                 "pivot": self.pivot_definition, "units": "m and rad per inner step, world frame"}
 
     pivot_definition = "the controlled tool's pivot"
+    # what `python -m tasks.<task> --demo` prints per episode: (info key, label) pairs of floats,
+    # and the info key whose mean over the episodes its summary reports (mean_<key>), if any
+    episode_report: tuple[tuple[str, str], ...] = ()
+    summary_mean: str | None = None
 
     def tool_pose(self) -> np.ndarray:
         return self.world.tool_pose(self.tool)
