@@ -11,8 +11,9 @@ Two models, both per particle and in Taichi, for the stages of `fluidsim.pbf`:
   at a substep's end, friction and restitution act on the motion relative to each tool.
 
 Both evaluate every tool's SDF at every particle, which dominates their cost; `tools_far` skips the
-analytic tools where a 1-Lipschitz distance bound proves them out of reach (mesh tools are always
-evaluated). Distances in metres, world frame.
+tools where a Lipschitz bound on their distance proves them out of reach (analytic SDFs are
+1-Lipschitz; a mesh's trilinear grid at most `MESH_LIPSCHITZ`). A skipped tool would have
+contributed nothing, so skipping changes no result. Distances in metres, world frame.
 
 Tool-against-tool tests for motion validity (host side, numpy) are `fluidsim.collision`.
 """
@@ -22,6 +23,11 @@ import taichi as ti
 from .ball import FloatingBall
 from .sdf import BIG, ShapeTable, dot, length, vec3
 from .shapes import KIND_MESH
+
+MESH_LIPSCHITZ = 3.0
+"""A bound on |grad d| of a MeshSDF lookup: trilinear interpolation of a 1-Lipschitz field's samples
+changes by at most 1 per unit along each axis (sqrt(3) in all), and outside the grid the distance to
+the grid box (1-Lipschitz) is added to the clamped lookup."""
 
 
 @ti.data_oriented
@@ -36,10 +42,11 @@ class Boundary:
         self.k = k
         self.lo = ti.Vector(list(domain_lo))
         self.hi = ti.Vector(list(domain_hi))
-        # Skipping far tools: at prediction, each particle's distance to the analytic tools less the
-        # reach of every tool term (`sdf_slack`, m) at `sdf_anchor`. SDFs are 1-Lipschitz, so while
-        # a particle stays within that slack of its anchor (tools do not move within a substep) every
-        # analytic tool's density, push and friction on it are exactly zero and are not evaluated.
+        # Skipping far tools: at prediction, how far each particle may move from `sdf_anchor` before
+        # any tool term can reach it (`sdf_slack`, m): each tool's distance less the reach of the
+        # terms, divided by its Lipschitz bound (1 analytic, MESH_LIPSCHITZ mesh). While a particle
+        # stays within that slack of its anchor (tools do not move within a substep) every tool's
+        # density, push and friction on it are exactly zero and are not evaluated.
         self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
         self.sdf_slack = ti.field(ti.f32, shape=n_max)
         # Distance (m) to the nearest analytic tool where `density` last evaluated them (-BIG where it
@@ -76,10 +83,11 @@ class Boundary:
         grad_ball = vec3(0.0, 0.0, 0.0)
         far = self.tools_far(i, p)
         gap = -BIG if far else BIG   # far: the tools' distances were not evaluated (no bound from them)
+        clearance = self.k["clearance"][None]
         for k in range(self.shapes.count[None]):
             d, nrm, mesh = self.tool_distance(k, p, far)
-            if not mesh:
-                gap = ti.min(gap, d)
+            # a mesh's distance may fall MESH_LIPSCHITZ times faster than p moves: its gap counts so
+            gap = ti.min(gap, (d - clearance) / MESH_LIPSCHITZ + clearance if mesh else d)
             if d < h:
                 r, dr = self.ghost_density(d)
                 rho += r
@@ -110,17 +118,17 @@ class Boundary:
     # --- collisions ------------------------------------------------------------------------------
     @ti.func
     def tool_distance(self, k, p, far):
-        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; an
-        analytic tool is not evaluated when `far` (tools_far) proves it out of reach: BIG then."""
+        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; not
+        evaluated when `far` (tools_far) proves every tool out of reach: BIG then."""
         mesh = self.shapes.kind[k] == KIND_MESH
         d, nrm = BIG, vec3(0.0, 1.0, 0.0)
-        if mesh or not far:
+        if not far:
             d, nrm = self.shapes.sdf_normal(k, p)
         return d, nrm, mesh
 
     @ti.func
     def tools_far(self, i, p):
-        """Whether p is provably beyond the reach of every analytic tool (see sdf_slack)."""
+        """Whether p is provably beyond the reach of every tool (see sdf_slack)."""
         slack = self.sdf_slack[i]
         d = p - self.sdf_anchor[i]
         return slack > 0 and dot(d, d) < slack * slack
@@ -129,9 +137,9 @@ class Boundary:
     def project(self, i, p, record: ti.template(), moved=BIG):
         """Push predicted position p of particle i out of every tool and the ball, into the box.
         With `record` (at prediction) also set the particle's far-tool slack and anchor. `moved` (m):
-        how far p is from where `density` last evaluated the analytic tools (`tool_gap`); SDFs are
-        1-Lipschitz, so if that gap less the move still exceeds the clearance (with 1 um for
-        rounding) no analytic tool can push p and none is evaluated."""
+        how far p is from where `density` last evaluated the tools (`tool_gap`, with each mesh's
+        distance scaled by MESH_LIPSCHITZ); if that gap less the move still exceeds the clearance
+        (with 1 um for rounding) no tool can push p and none is evaluated."""
         clearance = self.k["clearance"][None]
         far = False
         if ti.static(not record):
@@ -139,18 +147,18 @@ class Boundary:
                                            and self.tool_gap[i] - moved > clearance + 1e-6)
         slack = BIG
         pushed = False
+        # the farthest reach of a tool term: the ghost density (h) or the friction band
+        reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
         for k in range(self.shapes.count[None]):
             d, nrm, mesh = self.tool_distance(k, p, far)
-            if not mesh:
-                slack = ti.min(slack, d)
+            # how far p may move before tool k can reach it (a mesh's distance may fall faster)
+            slack = ti.min(slack, (d - reach) / MESH_LIPSCHITZ if mesh else d - reach)
             if d < clearance:
                 p += (clearance - d) * nrm
                 pushed = True
         if ti.static(record):
             self.sdf_anchor[i] = p
-            # the farthest reach of a tool term: the ghost density (h) or the friction band
-            reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
-            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack - reach)
+            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack)
         dp = self.ball.contact(p, clearance)
         p += dp
         if self.ball.active[None]:
