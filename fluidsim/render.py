@@ -120,8 +120,9 @@ class Renderer:
         self.fluid_key.from_numpy(np.full(shape, _EMPTY_KEY, np.int64))  # `compose` resets what a frame used
 
     # --- host side ------------------------------------------------------------------------------
-    def render(self, camera: Camera, rgb: bool = True) -> Frame:
-        """Render the world as `camera` sees it now. rgb=False skips the colour image."""
+    def render(self, camera: Camera, rgb: bool = True, fluid: bool = True) -> Frame:
+        """Render the world as `camera` sees it now. rgb=False skips the colour image; fluid=False
+        leaves the particles out (solids are seen through the water)."""
         if not isinstance(camera, Camera):
             raise TypeError(f"Renderer.render expects a fluidsim.camera.Camera, got {type(camera).__name__}")
         w, h = camera.width, camera.height
@@ -136,7 +137,7 @@ class Renderer:
         cx, cy = camera.principal_point
         r_cw = ti.Matrix(rot.tolist())
         eye = ti.Vector(pos.tolist())
-        self.splat_particles(world.num_particles, w, h, r_cw, eye, f, cx, cy, self.particle_radius)
+        self.splat_particles(world.num_particles if fluid else 0, w, h, r_cw, eye, f, cx, cy, self.particle_radius)
         self.trace_solids(w, h, r_cw, eye, f, cx, cy, int(self.floor), self.far, self.hit_tolerance)
         depth = np.empty((h, w), np.float32)
         ids = np.empty((h, w), np.int32)

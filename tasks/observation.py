@@ -111,29 +111,12 @@ class Observer:
         return obs, cloud.tool_visible
 
     def _render_cloud_frame(self):
-        """The observation camera's frame; with `water_occludes: false` the water is left out of it
-        (the renderer is pointed at a view of the world without particles for this one frame), so
-        the cloud's objects are seen through the water, as in the paper's ScoopBall."""
+        """The observation camera's frame; with `water_occludes: false` without the water, so the
+        cloud's objects are seen through it, as in the paper's ScoopBall."""
         self.renderer.world = self.world      # the renderer is shared by the Worlds of one capacity
-        if self.water_occludes:
-            return self.renderer.render(self.camera, rgb=self.images)
-        self.renderer.world = _WithoutWater(self.world)
-        try:
-            return self.renderer.render(self.camera, rgb=self.images)
-        finally:
-            self.renderer.world = self.world
+        return self.renderer.render(self.camera, rgb=self.images, fluid=self.water_occludes)
 
     def video_frame(self) -> np.ndarray:
         """(S, S, 3) uint8 RGB of the video camera."""
         self.renderer.world = self.world
         return self.renderer.render(self.video_camera, rgb=True).rgb
-
-
-class _WithoutWater:
-    """What `fluidsim.render.Renderer.render` reads of a World (its tools and particle count),
-    with no particles."""
-
-    num_particles = 0
-
-    def __init__(self, world) -> None:
-        self.tools = world.tools

@@ -268,3 +268,16 @@ def test_cloud_variants(scene, renderer):
     assert feats.shape == (2000, 6) and np.all(feats[:, 3:].sum(1) == 1)
     np.testing.assert_array_equal(feats[np.arange(2000), 3 + cloud.classes], 1)
     assert cloud.features(segmented=False).shape == (2000, 3)
+
+
+def test_fluid_false_sees_the_solids_through_the_water(scene, renderer):
+    """With fluid=False no pixel shows water, and the pixels the water covered show what is
+    behind it (the cups, the floor), as the same view of the scene without particles would."""
+    cam = _pour_scene(scene)
+    with_water = renderer.render(cam, rgb=False)
+    without = renderer.render(cam, rgb=False, fluid=False)
+    assert with_water.pixel_count(ID_FLUID) > 50 and without.pixel_count(ID_FLUID) == 0
+    covered = with_water.ids == ID_FLUID
+    # the water sits in a cup on the floor: behind every water pixel there is a solid, farther away
+    assert np.all(without.ids[covered] != ID_BACKGROUND)
+    assert np.all(without.depth[covered] >= with_water.depth[covered])
