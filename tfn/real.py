@@ -268,6 +268,7 @@ def record_from_sim(task: str, folder: str, seed: int = 0, steps: int | None = N
     horizon = steps or int(unwrapped.config["horizon"])
     poses, pivots, actions = [], [], []
     for t in range(horizon):
+        observer.renderer.world = unwrapped.world          # the renderer is shared by Worlds of one capacity
         frame = observer.renderer.render(camera, rgb=True)
         pose = np.asarray(unwrapped.tool_pose(), np.float64)
         poses.append(pose)
