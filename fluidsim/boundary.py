@@ -10,8 +10,8 @@ Two models, both per particle and in Taichi, for the stages of `fluidsim.pbf`:
   tool and the ball to the clearance (SimConfig.collision_distance) and kept inside the world box;
   at a substep's end, friction and restitution act on the motion relative to each tool.
 
-Both evaluate every tool's SDF at every particle, which dominates their cost; `tools_far` skips the
-tools where a Lipschitz bound on their distance proves them out of reach (analytic SDFs are
+Both evaluate every tool's SDF at every particle, which dominates their cost; a slack skips the
+tools where a Lipschitz bound on their distance proves them out of reach, per particle and tool (analytic SDFs are
 1-Lipschitz; a mesh's trilinear grid at most `MESH_LIPSCHITZ`). A skipped tool would have
 contributed nothing, so skipping changes no result. Distances in metres, world frame.
 
@@ -43,14 +43,16 @@ class Boundary:
         self.lo = ti.Vector(list(domain_lo))
         self.hi = ti.Vector(list(domain_hi))
         # Skipping far tools: at prediction, how far each particle may move from `sdf_anchor` before
-        # any tool term can reach it (`sdf_slack`, m): each tool's distance less the reach of the
-        # terms, divided by its Lipschitz bound (1 analytic, MESH_LIPSCHITZ mesh). While a particle
-        # stays within that slack of its anchor (tools do not move within a substep) every tool's
-        # density, push and friction on it are exactly zero and are not evaluated.
+        # tool k's terms can reach it (`sdf_slack[i, k]`, m): the tool's distance less the reach of
+        # the terms, divided by its Lipschitz bound (1 analytic, MESH_LIPSCHITZ mesh). While a
+        # particle stays within that slack of its anchor (tools do not move within a substep) tool
+        # k's density, push and friction on it are exactly zero and are not evaluated. Per tool, so
+        # that a particle beside one tool (the water box's wall) still skips the others (the ladle).
         self.sdf_anchor = ti.Vector.field(3, ti.f32, shape=n_max)
-        self.sdf_slack = ti.field(ti.f32, shape=n_max)
-        # Distance (m) to the nearest analytic tool where `density` last evaluated them (-BIG where it
-        # skipped them as far: no bound): lets the correction's collisions skip tools it cannot reach.
+        self.sdf_slack = ti.field(ti.f32, shape=(n_max, shapes.max_tools))
+        # A lower bound (m) on how far the particle may move from where `density` last saw the tools
+        # before any can push it, with each mesh's distance scaled by MESH_LIPSCHITZ (`tool_gap`):
+        # lets the correction's collisions skip tools they cannot reach.
         self.tool_gap = ti.field(ti.f32, shape=n_max)
         self.skip_far_tools = ti.field(ti.i32, shape=())   # 0: evaluate every tool (for tests)
 
@@ -76,22 +78,28 @@ class Boundary:
     def density(self, i, p):
         """Ghost density (1/m^3) at particle i's position p from every tool, the ball, the floor and
         the box walls, with its gradient (all solids, and the ball's share kept apart for the two-way
-        coupling). Records the nearest analytic tool's distance in `tool_gap`."""
+        coupling). Records a bound on the tools' distances in `tool_gap`."""
         h = self.k["h"][None]
         rho = 0.0
         grad = vec3(0.0, 0.0, 0.0)
         grad_ball = vec3(0.0, 0.0, 0.0)
-        far = self.tools_far(i, p)
-        gap = -BIG if far else BIG   # far: the tools' distances were not evaluated (no bound from them)
+        offset2 = self.anchor_offset2(i, p)
+        gap = BIG
         clearance = self.k["clearance"][None]
         for k in range(self.shapes.count[None]):
-            d, nrm, mesh = self.tool_distance(k, p, far)
-            # a mesh's distance may fall MESH_LIPSCHITZ times faster than p moves: its gap counts so
-            gap = ti.min(gap, (d - clearance) / MESH_LIPSCHITZ + clearance if mesh else d)
-            if d < h:
-                r, dr = self.ghost_density(d)
-                rho += r
-                grad += dr * nrm
+            slack = self.sdf_slack[i, k]
+            if slack > 0 and offset2 < slack * slack:
+                # skipped: its distance is at least clearance + L (slack - offset) (see sdf_slack)
+                gap = ti.min(gap, slack - ti.sqrt(offset2) + clearance)
+            else:
+                d, nrm = self.shapes.sdf_normal(k, p)
+                # a mesh's distance may fall MESH_LIPSCHITZ times faster than p moves: its gap counts so
+                mesh = self.shapes.kind[k] == KIND_MESH
+                gap = ti.min(gap, (d - clearance) / MESH_LIPSCHITZ + clearance if mesh else d)
+                if d < h:
+                    r, dr = self.ghost_density(d)
+                    rho += r
+                    grad += dr * nrm
         self.tool_gap[i] = gap
         if self.ball.active[None]:
             off = p - self.ball.center[None]
@@ -117,21 +125,22 @@ class Boundary:
 
     # --- collisions ------------------------------------------------------------------------------
     @ti.func
-    def tool_distance(self, k, p, far):
-        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; not
-        evaluated when `far` (tools_far) proves every tool out of reach: BIG then."""
-        mesh = self.shapes.kind[k] == KIND_MESH
-        d, nrm = BIG, vec3(0.0, 1.0, 0.0)
-        if not far:
-            d, nrm = self.shapes.sdf_normal(k, p)
-        return d, nrm, mesh
+    def anchor_offset2(self, i, p):
+        """Squared distance (m^2) of p from particle i's anchor (see sdf_slack)."""
+        d = p - self.sdf_anchor[i]
+        return dot(d, d)
 
     @ti.func
-    def tools_far(self, i, p):
-        """Whether p is provably beyond the reach of every tool (see sdf_slack)."""
-        slack = self.sdf_slack[i]
-        d = p - self.sdf_anchor[i]
-        return slack > 0 and dot(d, d) < slack * slack
+    def tool_distance(self, i, k, p, offset2, far):
+        """Signed distance (m) and outward normal of tool k at p, and whether it is a mesh; BIG when
+        `far` or when p is within tool k's slack of its anchor (`offset2`: anchor_offset2), which
+        proves the tool out of reach."""
+        mesh = self.shapes.kind[k] == KIND_MESH
+        d, nrm = BIG, vec3(0.0, 1.0, 0.0)
+        slack = self.sdf_slack[i, k]
+        if not (far or (slack > 0 and offset2 < slack * slack)):
+            d, nrm = self.shapes.sdf_normal(k, p)
+        return d, nrm, mesh
 
     @ti.func
     def project(self, i, p, record: ti.template(), moved=BIG):
@@ -142,23 +151,26 @@ class Boundary:
         (with 1 um for rounding) no tool can push p and none is evaluated."""
         clearance = self.k["clearance"][None]
         far = False
+        offset2 = BIG  # at prediction every tool is evaluated (no slack applies yet)
         if ti.static(not record):
-            far = self.tools_far(i, p) or (self.skip_far_tools[None] == 1
-                                           and self.tool_gap[i] - moved > clearance + 1e-6)
-        slack = BIG
+            offset2 = self.anchor_offset2(i, p)
+            far = self.skip_far_tools[None] == 1 and self.tool_gap[i] - moved > clearance + 1e-6
         pushed = False
         # the farthest reach of a tool term: the ghost density (h) or the friction band
         reach = ti.max(self.k["h"][None], clearance + 0.25 * self.k["spacing"][None])
         for k in range(self.shapes.count[None]):
-            d, nrm, mesh = self.tool_distance(k, p, far)
-            # how far p may move before tool k can reach it (a mesh's distance may fall faster)
-            slack = ti.min(slack, (d - reach) / MESH_LIPSCHITZ if mesh else d - reach)
+            d, nrm, mesh = self.tool_distance(i, k, p, offset2, far)
+            if ti.static(record):
+                # how far p may move before tool k can reach it (a mesh's distance may fall faster)
+                self.sdf_slack[i, k] = (d - reach) / MESH_LIPSCHITZ if mesh else d - reach
             if d < clearance:
                 p += (clearance - d) * nrm
                 pushed = True
         if ti.static(record):
             self.sdf_anchor[i] = p
-            self.sdf_slack[i] = ti.select(pushed or self.skip_far_tools[None] == 0, -1.0, slack)
+            if pushed or self.skip_far_tools[None] == 0:  # the slacks were measured before a push
+                for k in range(self.shapes.count[None]):
+                    self.sdf_slack[i, k] = -1.0
         dp = self.ball.contact(p, clearance)
         p += dp
         if self.ball.active[None]:
@@ -174,9 +186,9 @@ class Boundary:
         clearance = self.k["clearance"][None]
         band = clearance + 0.25 * self.k["spacing"][None]
         mu, e = self.k["friction"][None], self.k["restitution"][None]
-        far = self.tools_far(i, p)
+        offset2 = self.anchor_offset2(i, p)
         for k in range(self.shapes.count[None]):
-            d, nrm, _ = self.tool_distance(k, p, far)
+            d, nrm, _ = self.tool_distance(i, k, p, offset2, False)
             if d < band:
                 tool_disp = self.shapes.displacement(k, p)
                 rel = (p - x) - tool_disp

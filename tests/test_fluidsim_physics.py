@@ -259,30 +259,41 @@ def test_fast_launch_checks_its_arguments(world, case):
 
 
 def test_skipping_far_tools_is_exact(world):
-    """The solver skips the tool SDFs of particles provably out of their reach (1-Lipschitz
-    distance bounds: from the predicted position for every stage, and from calculate_lambda's
-    distances for the correction's collisions); that changes no bit of the result (a moving,
-    tilting cup of ~1300 particles)."""
+    """The solver skips, per particle and tool, the tool SDFs of particles provably out of their
+    reach (Lipschitz distance bounds: from the predicted position for every stage, and from
+    calculate_lambda's distances for the correction's collisions); that changes no bit of the
+    result (a moving, tilting cup of ~700 particles and a mesh paddle moving in its water)."""
+    import trimesh
+
+    from fluidsim import MeshSDF
+
     boundary = world.solver.boundary
+    paddle = MeshSDF(trimesh.creation.box(extents=(0.04, 0.12, 0.04)), resolution=24, name="paddle")
 
     def run():
         world.clear()
         cup = BoxContainer(0.2, 0.2, 0.3, 0.02)
         i = world.add_tool(cup, make_pose())
+        j = world.add_tool(paddle, make_pose(position=(0.05, 0.14, 0.0)))
         world.add_fluid_block((-0.1, 0.02, -0.1), (0.1, 0.13, 0.1))
-        pose = world.tool_pose(i)
+        pose, paddle_pose = world.tool_pose(i), world.tool_pose(j)
         for _ in range(10):
             pose = apply_delta(pose, cup.pivot_local, [0.004, 0.002, 0.0, 0.0, 0.0, 0.01])
+            paddle_pose = apply_delta(paddle_pose, paddle.pivot_local, [-0.004, -0.003, 0.0, 0.0, 0.02, 0.0])
             world.set_tool_pose(i, pose)
+            world.set_tool_pose(j, paddle_pose)
             world.step()
-        far = boundary.sdf_slack.to_numpy()[:world.num_particles] > 0
-        gap = boundary.tool_gap.to_numpy()[:world.num_particles]
-        near_but_clear = (gap > 2 * world.solver.k["clearance"][None]) & (gap < 1e3)
-        return world.particle_positions().copy(), world.particle_velocities().copy(), far, near_but_clear
+        n = world.num_particles
+        slack = boundary.sdf_slack.to_numpy()[:n, :2]
+        gap = boundary.tool_gap.to_numpy()[:n]
+        return world.particle_positions().copy(), world.particle_velocities().copy(), slack, gap
 
-    x_fast, v_fast, far, near_but_clear = run()
-    assert far.mean() > 0.2              # the skip did happen for a good share of the particles
-    assert near_but_clear.mean() > 0.1   # and the correction's skip for many of the others
+    x_fast, v_fast, slack, gap = run()
+    far = slack > 0
+    assert far.all(axis=1).mean() > 0.06       # both tools skipped for a share of the particles (0.12)
+    assert (far[:, 1] & ~far[:, 0]).mean() > 0.25  # the paddle skipped beside the cup's walls (0.48)
+    near_but_clear = ~far.all(axis=1) & (gap > 2 * world.solver.k["clearance"][None]) & (gap < 1e3)
+    assert near_but_clear.mean() > 0.04         # and the correction's skip for others (0.08)
     boundary.skip_far_tools[None] = 0
     try:
         x_full, v_full, _, _ = run()
