@@ -1,4 +1,4 @@
-# PourWater-3D, a row of the paper's Table 1 under the cpu protocol.
+# PourWater-3D, a row of the paper's Table 1 under the `cpu` protocol.
 # PCL Dense Transformation (PM): as above, point matching on the tool points.
 inherit: pour3d_directvector_cpu.yaml
 run_dir: runs/pour3d_densetransformation-pm_cpu

@@ -1,4 +1,4 @@
-# PourWater-3D, a ToolFlowNet ablation of the paper's Table 1 under the cpu protocol.
+# PourWater-3D, a row of the paper's Table 1 under the `cpu` protocol.
 # MSE after SVD: MSE of the SVD's action instead of point matching, with consistency.
 inherit: pour3d_toolflownet_cpu.yaml
 run_dir: runs/pour3d_toolflownet-mseaftersvd_cpu

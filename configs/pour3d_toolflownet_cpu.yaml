@@ -1,30 +1,11 @@
-# PourWater-3D, toolflownet, sized for a 2-vCPU machine: demos + training + evaluation of one run
-# within about 60 minutes (docs/results/README.md has the measured wall times and CPUs).
-# Fewer demos, points, neighbours, epochs and evaluation episodes than the paper
-# (configs/pour3d_toolflownet_paper.yaml).
+# PourWater-3D, ToolFlowNet (PM + consistency), the `cpu` protocol (base/cpu.yaml).
+# The other rows of Table 1 for this task and protocol inherit this file.
+inherit: base/cpu.yaml
 task: PourWater-3D
-protocol: cpu
-protocol_seeds: [0]
 run_dir: runs/pour3d_toolflownet_cpu
 policy:
   method: toolflownet
-  max_points: 512
-  neighbors1: 16
-  neighbors2: 16
   loss: pm
-  consistency_weight: 0.5     # lambda (paper: 0.5 was best for PourWater-3D, Table 7)
-  target_scale: 250.0
-  precision: auto            # bf16 where the CPU has it natively (AVX512-BF16 / AMX), else fp32
+  consistency_weight: 0.5     # lambda (paper, Table 7: best for PourWater-3D)
 data:
   path: data/PourWater-3D_50
-  num_demos: 50
-  generate_seed: 0
-train:
-  epochs: 20
-  batch_size: 24
-  lr: 1.0e-4
-  seed: 0
-eval:
-  every_epochs: 5
-  episodes: 10
-  seed_start: 100000

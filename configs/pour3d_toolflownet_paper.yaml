@@ -1,30 +1,11 @@
-# PourWater-3D, toolflownet, the paper's protocol (a GPU job): 100 demos, 2000 points, 64 neighbours,
-# 500 epochs, evaluation every 25 epochs on 25 held-out seeds; 5 training seeds (protocol_seeds;
-# run them all with --all-seeds). See docs of tfn.config for every key.
+# PourWater-3D, ToolFlowNet (PM + consistency), the `paper` protocol (base/paper.yaml).
+# The other rows of Table 1 for this task and protocol inherit this file.
+inherit: base/paper.yaml
 task: PourWater-3D
-protocol: paper
-protocol_seeds: [0, 1, 2, 3, 4]
 run_dir: runs/pour3d_toolflownet_paper
 policy:
   method: toolflownet
-  max_points: 2000
-  neighbors1: 64
-  neighbors2: 64
   loss: pm
-  consistency_weight: 0.5     # lambda (paper: 0.5 was best for PourWater-3D, Table 7)
-  target_scale: 250.0
-  precision: fp32             # the exact float32 network of the paper
+  consistency_weight: 0.5     # lambda (paper, Table 7: best for PourWater-3D)
 data:
   path: data/PourWater-3D_100
-  num_demos: 100
-  generate_seed: 0
-train:
-  epochs: 500
-  batch_size: 24
-  lr: 1.0e-4
-  seed: 0
-  device: auto               # CUDA when present: the paper protocol is a GPU job; it runs on a CPU too
-eval:
-  every_epochs: 25
-  episodes: 25
-  seed_start: 100000

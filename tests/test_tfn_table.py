@@ -65,3 +65,46 @@ def test_table_of_an_empty_folder_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         table.main([str(tmp_path)])
     assert e.value.code == 2 and "no run summaries" in capsys.readouterr().err
+
+
+def test_one_seed_has_no_standard_error():
+    out = stats.protocol_statistic([_summary("T", "a", "m", 0, [0.2, 0.6])])
+    assert out["stderr"] is None and out["stderr_curve"] is None and out["normalized_success"] == pytest.approx(0.75)
+
+
+def test_the_table_has_the_papers_layout_and_plots(tmp_path, capsys):
+    """Columns ScoopBall-4D, ScoopBall-6D, PourWater-3D, PourWater-6D, average; rows in Table 1's
+    order whatever the file order; a cell not run is '-', not invented; a row's average says over
+    how many tasks it is; summary files can be named directly."""
+    paths = []
+    for tag, task, method, s in (("a", "PourWater-3D", "toolflownet", 0.6),
+                                 ("b", "PourWater-3D", "directvector", 0.3), ("c", "ScoopBall-4D", "toolflownet", 0.8)):
+        path = tmp_path / f"{tag}_summary.json"
+        path.write_text(json.dumps(_summary(task, f"/elsewhere/{tag}", method, 0, [s / 2, s], demo=1.0, episodes=10)))
+        paths.append(str(path))
+    assert table.main(paths + ["--out", str(tmp_path / "out"), "--name", "table1_cpu"]) == 0
+    md = (tmp_path / "out" / "table1_cpu.md").read_text().splitlines()
+    header = next(line for line in md if line.startswith("| method"))
+    assert header == "| method | row | ScoopBall-4D | ScoopBall-6D | PourWater-3D | PourWater-6D | average |"
+    rows = [line for line in md if line.startswith("| directvector") or line.startswith("| toolflownet")][:2]
+    assert rows[0] == ("| directvector | PCL Direct Vector (MSE) | - | - | 0.300 (1 seed, 10 ep.) | - "
+                       "| 0.300 (1 of 4 tasks) |")
+    assert rows[1].startswith("| toolflownet | ToolFlowNet (PM + consistency) | 0.800 (1 seed, 10 ep.) | - | 0.600")
+    assert rows[1].endswith("| 0.700 (2 of 4 tasks) |")
+    cells = json.loads((tmp_path / "out" / "table1_cpu.json").read_text())
+    assert sorted((c["task"], c["method"]) for c in cells) == [
+        ("PourWater-3D", "directvector"), ("PourWater-3D", "toolflownet"), ("ScoopBall-4D", "toolflownet")]
+    for name in ("table1_cpu_curves.png", "table1_cpu_bars.png"):
+        assert (tmp_path / "out" / name).stat().st_size > 5000
+
+
+def test_seeds_of_different_recipes_are_not_mixed(tmp_path, capsys):
+    """Two seeds of one cell whose run directories hold configs that differ beyond seed and folder."""
+    for seed, epochs in ((0, 20), (1, 40)):
+        d = tmp_path / "pour3d_toolflownet_cpu" / f"seed_{seed}"
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text(json.dumps(_summary("PourWater-3D", str(d), "toolflownet", seed, [0.5])))
+        (d / "config.yaml").write_text(f"run_dir: {d}\ntrain:\n  seed: {seed}\n  epochs: {epochs}\n")
+    with pytest.raises(SystemExit):
+        table.main([str(tmp_path)])
+    assert "different recipes (differ in ['train.epochs'])" in capsys.readouterr().err

@@ -276,23 +276,6 @@ def test_dataset_with_other_classes_is_refused(tmp_path):
         tfn_train.main(["--config", path])
 
 
-def test_shipped_configs_load_and_name_their_protocol():
-    import glob
-    import os
-    paths = sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "pour3d_*_*.yaml")))
-    assert len(paths) >= 8
-    for path in paths:
-        cfg = load_config(path)
-        task, method, protocol = os.path.basename(path)[:-5].split("_")
-        method, _, variant = method.partition("-")              # "toolflownet-noskip": an ablation
-        assert cfg.policy.method == method and cfg.protocol == protocol and cfg.task == "PourWater-3D"
-        assert cfg.run_dir.endswith(os.path.basename(path)[:-5]), path
-        if protocol == "paper":
-            assert cfg.train.device == "auto"
-            assert (cfg.policy.max_points, cfg.policy.neighbors1, cfg.train.epochs) == (2000, 64, 500)
-            assert (cfg.eval.every_epochs, cfg.eval.episodes, len(cfg.protocol_seeds)) == (25, 25, 5)
-
-
 def test_all_seeds_aggregates(tmp_path, capsys):
     path = _config(tmp_path, epochs=1)
     assert tfn_train.main(["--config", path, "--all-seeds", "protocol_seeds=[0, 1]", "--json"]) == 0

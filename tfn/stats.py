@@ -16,8 +16,9 @@ import numpy as np
 
 def protocol_statistic(runs: list[dict]) -> dict:
     """`runs`: the summaries (tfn.train's summary.json) of one task and method at several seeds.
-    -> {seeds, episodes, eval_epochs, success_curve, best_epoch, best_success, best_success_stderr,
-    demonstrator_success, normalized_success, stderr, mean_over_epochs}. Only the epochs every
+    -> {seeds, episodes, eval_epochs, success_curve, stderr_curve, best_epoch, best_success,
+    best_success_stderr, demonstrator_success, normalized_success, stderr, mean_over_epochs}
+    (stderr_curve: the standard error over seeds per epoch, raw; both None for one seed). Only the epochs every
     seed evaluated count; the demonstrator success must be the same for every seed (same
     evaluation seeds)."""
     if not runs:
@@ -33,7 +34,9 @@ def protocol_statistic(runs: list[dict]) -> dict:
     # the first best epoch (ties within float rounding of the means go to the earlier epoch)
     best = int(np.flatnonzero(curve >= curve.max() - 1e-9)[0])
     n = len(runs)
-    stderr = float(per_seed[:, best].std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+    # one seed has no standard error: None, not 0
+    stderr_curve = (per_seed.std(0, ddof=1) / math.sqrt(n)).tolist() if n > 1 else None
+    stderr = stderr_curve[best] if n > 1 else None
     demos = {r.get("demonstrator_success") for r in runs}
     if len(demos) != 1:
         raise ValueError(f"the runs {where} report different demonstrator successes {sorted(map(str, demos))}: "
@@ -42,7 +45,8 @@ def protocol_statistic(runs: list[dict]) -> dict:
     norm = (lambda x: x / demo) if demo else (lambda x: None)
     episodes = sorted({int(e.get("episodes", 0)) for r in runs for e in r["evaluations"]})
     return {"seeds": [r.get("train_seed") for r in runs], "episodes": episodes[-1] if episodes else 0,
-            "eval_epochs": epochs, "success_curve": curve.tolist(), "best_epoch": epochs[best],
+            "eval_epochs": epochs, "success_curve": curve.tolist(),
+            "stderr_curve": stderr_curve, "best_epoch": epochs[best],
             "best_success": float(curve[best]), "best_success_stderr": stderr, "demonstrator_success": demo,
-            "normalized_success": norm(float(curve[best])), "stderr": norm(stderr),
+            "normalized_success": norm(float(curve[best])), "stderr": None if stderr is None else norm(stderr),
             "mean_over_epochs": norm(float(curve.mean()))}

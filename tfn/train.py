@@ -125,6 +125,48 @@ def _metrics_epoch(line: str) -> float:
         return math.inf
 
 
+def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
+    """Refuse a run directory that holds a started run (config.yaml and latest.pt) of another
+    config, naming the differing keys: resuming it would mix two experiments."""
+    path = os.path.join(run_dir, "config.yaml")
+    if not (os.path.isfile(path) and os.path.isfile(os.path.join(run_dir, "latest.pt"))):
+        return
+    try:
+        with open(path) as f:
+            old = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(old, dict):
+        raise ValueError(f"{path}: not a config mapping; use another run_dir")
+    if old != config_dict:
+        raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
+                         f"{differing_keys(old, config_dict)}); use another run_dir")
+
+
+def open_eval_env(cfg: Config, spec: TaskSpec, demos):
+    """The evaluation env of `cfg`, checked against the dataset it was trained on (same classes,
+    action dims and observation settings)."""
+    env = make_env(cfg.eval.env_factory, cfg.task, cfg.data.task_overrides)
+    info = env.unwrapped.spec_info
+    names, dims = list(spec_field(info, "class_names")), [int(d) for d in spec_field(info, "action_dims")]
+    if names != spec.class_names or dims != spec.action_dims:
+        raise ValueError(f"env {cfg.task} has classes {names} / action dims {dims}, the dataset "
+                         f"{cfg.data.path} has {spec.class_names} / {spec.action_dims}")
+    _check_same_observation(getattr(env.unwrapped, "config", None), demos, cfg.data.path)
+    return env
+
+
+def rollouts(cfg: Config, spec: TaskSpec, demos, policy, seeds) -> list[dict]:
+    """Closed-loop episodes from `seeds` in seed order, [{seed, success, steps, return}]: the
+    policy's actions, or the env's demonstrator when `policy` is None."""
+    env = open_eval_env(cfg, spec, demos)
+    try:
+        act = env.unwrapped.demonstrator() if policy is None else (lambda obs, info: policy.act(obs))
+        return run_episodes(env, act, seeds, cfg.eval.max_steps, progress=cfg.train.progress)
+    finally:
+        env.close()
+
+
 class Workspace:
     """Wires dataset, policy, optimiser, evaluation and the run directory for one training seed."""
 
@@ -162,19 +204,9 @@ class Workspace:
 
     # --- run directory -------------------------------------------------------------------------
     def _check_or_write_config(self) -> None:
-        path = os.path.join(self.run_dir, "config.yaml")
-        if os.path.isfile(path) and os.path.isfile(os.path.join(self.run_dir, "latest.pt")):
-            try:
-                with open(path) as f:
-                    old = yaml.safe_load(f)
-            except yaml.YAMLError as e:
-                raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-            if not isinstance(old, dict):
-                raise ValueError(f"{path}: not a config mapping; use another run_dir")
-            if old != self.config_dict:
-                raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
-                                 f"{differing_keys(old, self.config_dict)}); use another run_dir")
-        write_atomic(path, yaml.safe_dump(self.config_dict, sort_keys=False).encode())
+        check_run_dir_config(self.run_dir, self.config_dict)
+        write_atomic(os.path.join(self.run_dir, "config.yaml"),
+                     yaml.safe_dump(self.config_dict, sort_keys=False).encode())
 
     def _log(self, record: dict) -> None:
         with open(os.path.join(self.run_dir, "metrics.jsonl"), "a") as f:
@@ -214,15 +246,9 @@ class Workspace:
         checkpoint.save(os.path.join(self.run_dir, name), self.policy, self.config_dict, **extra)
 
     # --- evaluation ----------------------------------------------------------------------------
-    def _env(self):
-        env = make_env(self.cfg.eval.env_factory, self.cfg.task, self.cfg.data.task_overrides)
-        info = env.unwrapped.spec_info
-        names, dims = list(spec_field(info, "class_names")), [int(d) for d in spec_field(info, "action_dims")]
-        if names != self.spec.class_names or dims != self.spec.action_dims:
-            raise ValueError(f"env {self.cfg.task} has classes {names} / action dims {dims}, the dataset "
-                             f"{self.cfg.data.path} has {self.spec.class_names} / {self.spec.action_dims}")
-        _check_same_observation(getattr(env.unwrapped, "config", None), self.demos, self.cfg.data.path)
-        return env
+    def rollouts(self, policy, seeds) -> list[dict]:
+        """Where the evaluation episodes run (tfn.experiment spreads them over Ray tasks)."""
+        return rollouts(self.cfg, self.spec, self.demos, policy, seeds)
 
     def demonstrator_success(self) -> float | None:
         if not self.cfg.eval.normalize:
@@ -232,19 +258,13 @@ class Workspace:
             cached = read_json(path)
             if isinstance(cached, dict) and cached.get("seeds") == self.eval_seeds:
                 return cached["success"]
-        env = self._env()
-        demo = env.unwrapped.demonstrator()
-        results = run_episodes(env, demo, self.eval_seeds, self.cfg.eval.max_steps, progress=self.cfg.train.progress)
+        results = self.rollouts(None, self.eval_seeds)
         out = {"seeds": self.eval_seeds, "success": success_rate(results), "episodes": results}
         write_json(path, out)
-        env.close()
         return out["success"]
 
     def evaluate(self) -> dict:
-        env = self._env()
-        results = run_episodes(env, lambda obs, info: self.policy.act(obs), self.eval_seeds,
-                               self.cfg.eval.max_steps, progress=self.cfg.train.progress)
-        env.close()
+        results = self.rollouts(self.policy, self.eval_seeds)
         return {"success": success_rate(results), "episodes": len(results),
                 "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0}
 

@@ -1,0 +1,6 @@
+# PourWater-3D, a row of the paper's Table 1 under the `paper` protocol.
+# MSE after SVD: MSE of the SVD's action instead of point matching, with consistency.
+inherit: pour3d_toolflownet_paper.yaml
+run_dir: runs/pour3d_toolflownet-mseaftersvd_paper
+policy:
+  loss: mse

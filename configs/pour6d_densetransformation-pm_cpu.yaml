@@ -1,0 +1,7 @@
+# PourWater-6D, a row of the paper's Table 1 under the `cpu` protocol.
+# PCL Dense Transformation (PM): as above, point matching on the tool points.
+inherit: pour6d_directvector_cpu.yaml
+run_dir: runs/pour6d_densetransformation-pm_cpu
+policy:
+  method: densetransformation
+  loss: pm

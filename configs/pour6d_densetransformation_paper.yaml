@@ -1,0 +1,6 @@
+# PourWater-6D, a row of the paper's Table 1 under the `paper` protocol.
+# PCL Dense Transformation (MSE): the segmentation PointNet++'s 6-vector on a point at the pivot.
+inherit: pour6d_directvector_paper.yaml
+run_dir: runs/pour6d_densetransformation_paper
+policy:
+  method: densetransformation

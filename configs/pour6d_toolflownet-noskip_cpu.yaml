@@ -1,0 +1,6 @@
+# PourWater-6D, a row of the paper's Table 1 under the `cpu` protocol.
+# No Skip Conn.: the segmentation PointNet++ without its skip connections.
+inherit: pour6d_toolflownet_cpu.yaml
+run_dir: runs/pour6d_toolflownet-noskip_cpu
+policy:
+  skip_connections: false

@@ -1,0 +1,6 @@
+# ScoopBall-4D, a row of the paper's Table 1 under the `cpu` protocol.
+# No Consistency: point matching after the SVD without the consistency term.
+inherit: scoop4d_toolflownet_cpu.yaml
+run_dir: runs/scoop4d_toolflownet-noconsistency_cpu
+policy:
+  consistency_weight: 0.0

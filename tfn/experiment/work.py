@@ -1,0 +1,120 @@
+"""What runs inside the Ray tasks of an experiment: dataset generation, a training run, a chunk of
+evaluation episodes. Plain functions of plain data (config dicts), so that any node can run them."""
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import time
+
+
+@contextlib.contextmanager
+def dataset_lock(path: str):
+    """An exclusive file lock beside the dataset folder, held while a process generates or opens
+    it (tfn.train generates a missing or incomplete dataset when it opens one): two processes on
+    any node that sees the folder never write it at once."""
+    lock = os.path.abspath(path).rstrip(os.sep) + ".lock"
+    os.makedirs(os.path.dirname(lock), exist_ok=True)
+    with open(lock, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _enter(cwd: str, setup) -> None:
+    """A Ray worker's preamble: the driver's folder (configs hold paths relative to it) and the
+    program's registrations (tfn.rollout.register_*), which every process must make."""
+    if not os.path.isdir(cwd):
+        raise FileNotFoundError(f"{cwd}: the runner's folder is not on this node (the checkout, data and "
+                                f"run root must be at the same paths on every node)")
+    os.chdir(cwd)
+    if setup is not None:
+        setup()
+
+
+def prepare_dataset(cfg_dict: dict, cwd: str, setup=None) -> dict:
+    """Generate (or complete and verify) a dataset, holding its lock."""
+    from ..config import config_from_dict
+    from ..train import ensure_dataset
+
+    _enter(cwd, setup)
+    cfg = config_from_dict(cfg_dict)
+    t0 = time.time()
+    with dataset_lock(cfg.data.path):
+        demos = ensure_dataset(cfg)
+    return {"path": cfg.data.path, "episodes": demos.num_episodes, "wall_s": round(time.time() - t0, 2)}
+
+
+def train_run(cfg_dict: dict, cwd: str, eval_tasks: int = 0, threads: int = 1, setup=None,
+              dataset: dict | None = None) -> dict:
+    """One run (tfn.train.Workspace, resumed from its latest.pt), timed; `dataset` is the result of
+    its prepare_dataset task (passed so that Ray starts the run after it)."""
+    t_start = time.time()
+    import torch
+
+    from .. import checkpoint
+    from ..config import config_from_dict
+    from ..train import Workspace
+
+    _enter(cwd, setup)
+    cfg = config_from_dict(cfg_dict)
+    if not cfg.train.threads:
+        torch.set_num_threads(max(1, int(threads)))
+    latest = os.path.join(cfg.run_dir, "latest.pt")
+    resumed = int(checkpoint.load_raw(latest)["epoch"]) if os.path.isfile(latest) else None
+    cls = Workspace if eval_tasks <= 1 else _spread_workspace(eval_tasks, cwd, setup)
+    with dataset_lock(cfg.data.path):
+        ws = cls(cfg)
+    t_ready = time.time()
+    summary = ws.run()
+    t_end = time.time()
+    keys = ("best_success", "best_normalized_success", "best_epoch", "mean_success", "demonstrator_success",
+            "epochs", "precision")
+    return {**{k: summary.get(k) for k in keys}, "resumed_from_epoch": resumed, "device": str(ws.device),
+            "t_start": t_start, "t_ready": t_ready, "t_end": t_end}
+
+
+def episodes_chunk(cfg_dict: dict, spec: dict, state, seeds: list[int], cwd: str, setup=None) -> list[dict]:
+    """Evaluation episodes from `seeds` in a Ray task: the policy rebuilt from its weights on the
+    CPU (`state` None: the demonstrator)."""
+    from tasks.dataset import DemoDataset
+
+    from ..config import config_from_dict
+    from ..policies import TaskSpec, build_policy
+    from ..train import rollouts
+
+    _enter(cwd, setup)
+    cfg = config_from_dict(cfg_dict)
+    task_spec = TaskSpec(**spec)
+    policy = None
+    if state is not None:
+        policy = build_policy(cfg.policy, task_spec)
+        policy.load_state_dict(state)
+        policy.set_compute_dtype("cpu")
+        policy.eval()
+    return rollouts(cfg, task_spec, DemoDataset(cfg.data.path, task=cfg.task), policy, seeds)
+
+
+def _spread_workspace(num_tasks: int, cwd: str, setup):
+    """A Workspace whose evaluation episodes run as `num_tasks` Ray tasks (contiguous seed chunks,
+    results in seed order, so the evaluation is the one a single process makes)."""
+    import ray
+
+    from ..train import Workspace
+
+    remote = ray.remote(num_cpus=1)(episodes_chunk)
+
+    class SpreadWorkspace(Workspace):
+        def rollouts(self, policy, seeds):
+            seeds = list(seeds)
+            state = None if policy is None else ray.put({k: v.detach().cpu() for k, v in policy.state_dict().items()})
+            spec = {"task": self.spec.task, "class_names": list(self.spec.class_names),
+                    "action_dims": list(self.spec.action_dims)}
+            size = -(-len(seeds) // num_tasks)
+            chunks = [seeds[i:i + size] for i in range(0, len(seeds), size)]
+            parts = ray.get([remote.remote(self.config_dict, spec, state, c, cwd, setup) for c in chunks])
+            return [r for part in parts for r in part]
+
+    return SpreadWorkspace
