@@ -11,7 +11,8 @@ import pytest
     ("sim", ["particle_substeps_per_s", "seconds_per_env_step", "profile_5k"]),
     ("render", ["render_ms_128"]),
     ("tasks", ["scoopball_4d_episode_s", "scoopball_6d_episode_s", "pourwater_3d_episode_s"]),
-    ("tfn", ["train_step_s_2000", "infer_ms_2000", "serve_roundtrip_ms_2000", "serve_overhead_ms_2000"]),
+    ("tfn", ["train_step_s_2000", "infer_ms_2000", "serve_roundtrip_ms_2000", "serve_overhead_ms_2000",
+             "serve_transport_ms_2000"]),
 ])
 def test_bench_suite_ends_with_json(suite, keys):
     extra = ["--no-compile"] if suite == "sim" else []

@@ -149,6 +149,19 @@ def test_bytes_that_are_not_a_valid_message_get_an_error(handler, data, pattern)
     assert reply["ok"] is False and re.search(pattern, reply["error"]), reply["error"]
 
 
+def test_an_unforeseen_failure_becomes_an_error_reply(policy):
+    """An exception no check foresaw (here the policy's own) is answered, not raised: the serving
+    loop never ends on a request."""
+    class Failing:
+        spec = policy.spec
+
+        def act(self, obs):
+            raise TypeError("boom")
+
+    reply = _reply(serve.PolicyHandler(Failing(), {}), {"type": "act", **_obs()})
+    assert reply["ok"] is False and "could not handle the request (TypeError: boom)" in reply["error"]
+
+
 # --- over loopback -----------------------------------------------------------------------------------
 def test_client_over_loopback_equals_in_process_act(server, policy):
     obs = _obs(seed=3)
@@ -181,15 +194,32 @@ def test_a_silent_endpoint_times_out_and_the_client_recovers(server):
         assert client.health()["ok"]
 
 
+def _mutated(rng, message: dict) -> bytes:
+    """`message` with one field (or one array's dtype, shape or data) replaced by a random value."""
+    junk = [None, True, -1, 2 ** 40, 1.5, float("nan"), "act", b"\x00" * 5, [], [1, [2, [3]]], {"k": 1},
+            {"__ndarray__": 1, "dtype": "<f4", "shape": [int(rng.integers(0, 9)), 3], "data": rng.bytes(24)},
+            {"__ndarray__": 1, "dtype": "<f4", "shape": [2 ** 62, 2 ** 62], "data": b""}]
+    raw = msgpack.unpackb(wire.encode(message), raw=False)
+    key = list(raw)[int(rng.integers(len(raw)))]
+    if isinstance(raw[key], dict) and rng.random() < 0.5:
+        raw[key][["dtype", "shape", "data"][int(rng.integers(3))]] = junk[int(rng.integers(len(junk)))]
+    else:
+        raw[key] = junk[int(rng.integers(len(junk)))]
+    return msgpack.packb(raw, use_bin_type=True)
+
+
 def test_the_server_survives_random_and_truncated_messages(server, policy):
-    """Fuzz (bounded: 60 messages, loopback): every one gets an error reply or a valid one, and a
-    valid request is answered afterwards."""
+    """Fuzz (bounded: 90 messages within 30 s, loopback): random bytes, truncated requests and
+    requests with one field replaced by junk each get a valid reply or an error reply from the
+    checks (not the last-resort one), and a valid request is answered afterwards."""
     import zmq
 
     rng = np.random.default_rng(7)
     good = wire.encode({"type": "act", **_obs()})
     cases = [rng.bytes(int(rng.integers(0, 300))) for _ in range(30)]
     cases += [good[:int(rng.integers(0, len(good)))] for _ in range(30)]
+    cases += [_mutated(rng, {"type": "act", **_obs()}) for _ in range(30)]
+    t0 = time.monotonic()
     ctx = zmq.Context()
     sock = ctx.socket(zmq.REQ)
     sock.setsockopt(zmq.RCVTIMEO, 5000)
@@ -200,11 +230,32 @@ def test_the_server_survives_random_and_truncated_messages(server, policy):
             sock.send(blob)
             reply = wire.decode(sock.recv())
             assert reply["ok"] is False or "action" in reply or "status" in reply or "task" in reply
+            assert "could not handle" not in reply.get("error", ""), reply["error"]      # foreseen, named
         sock.send(good)
         assert np.array_equal(wire.decode(sock.recv())["action"], policy.act(_obs()))
     finally:
         sock.close(0)
         ctx.term()
+    assert time.monotonic() - t0 < 30.0
+
+
+def test_an_oversized_message_is_refused_and_a_huge_one_dropped(server, policy):
+    """Over loopback (limit 1 MiB): 1.5 MiB gets an error reply naming the limit; 5 MiB, past the
+    socket's cap (SOCKET_LIMIT_FACTOR x the limit), is dropped unread and its client times out;
+    the server answers a valid request afterwards. The client refuses an oversized request itself."""
+    with PolicyClient(server.endpoint, timeout_s=1.0) as client:
+        big = {"type": "health", "pad": b"x" * (3 << 19)}
+        with pytest.raises(ServerError, match="exceeds the limit of 1048576"):
+            client.request(big)
+        client.max_message_bytes = 16 << 20
+        with pytest.raises(TimeoutError, match="no reply"):
+            client.request({"type": "health", "pad": b"x" * (5 << 20)})
+        assert client.health()["ok"]
+        obs = _obs()
+        assert np.array_equal(client.act(obs["points"], classes=obs["classes"], pivot=obs["pivot"]), policy.act(obs))
+    with PolicyClient(server.endpoint, timeout_s=1.0, max_message_bytes=1000) as client:
+        with pytest.raises(ValueError, match="exceeds the limit of 1000"):
+            client.act(np.zeros((200, 3), np.float32), classes=np.zeros(200, np.int64), pivot=np.zeros(3))
 
 
 def test_cli_serves_a_checkpoint_and_stops_on_sigterm(tmp_path, policy):

@@ -8,7 +8,8 @@
 Arguments are checked here as the server checks them, so a bad call fails before it is sent.
 A request without a reply within `timeout_s` raises TimeoutError and resets the socket (a REQ
 socket cannot send again until it has received), so the next call works; an error reply raises
-`ServerError` with the server's message.
+`ServerError` with the server's message. After an act, `last_server_ms` is the time (ms) the
+server says it spent on it, so a round trip splits into the policy's time and the transport's.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ class PolicyClient:
         self.endpoint, self.timeout_ms, self.max_message_bytes = endpoint, int(1e3 * timeout_s), max_message_bytes
         self.context = zmq.Context()
         self.socket = None
+        self.last_server_ms = None
         self._connect()
 
     def _connect(self) -> None:
@@ -48,12 +50,16 @@ class PolicyClient:
         """Send one request, return the decoded reply (ServerError if it says ok: false)."""
         import zmq
 
+        data = wire.encode(message)
+        if len(data) > self.max_message_bytes:
+            raise ValueError(f"a request of {len(data)} bytes exceeds the limit of {self.max_message_bytes}")
         try:
-            self.socket.send(wire.encode(message))
+            self.socket.send(data)
             reply = wire.decode(self.socket.recv(), self.max_message_bytes)
         except zmq.Again:
             self._connect()
             raise TimeoutError(f"no reply from {self.endpoint} within {self.timeout_ms} ms") from None
+        self.last_server_ms = reply.get("server_ms")
         if not reply.get("ok", False):
             raise ServerError(f"{self.endpoint}: {reply.get('error', 'error reply without a message')}")
         return reply

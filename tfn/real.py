@@ -1,15 +1,16 @@
 """Real demonstrations into the dataset tfn.train reads, as in the paper's physical experiments.
 
     python -m tfn.real convert RECORDING OUT [--min-translation 0.01] [--hsv-lo H S V] [--hsv-hi H S V]
+    python -m tfn.real record-sim TASK OUT [--seed 0] [--steps N] [--hsv-lo H S V --hsv-hi H S V] [--set KEY=VALUE]
 
 A recording (docs/real.md) holds per step the RGB and depth images of one camera, its
 intrinsics and extrinsics, and the robot's end-effector pose; once, the tool's mesh and the
 gripper-to-tool transform. The conversion builds per kept step the segmented cloud of the
 physical protocol:
 
-- target points: the depth pixels whose colour lies in an HSV box (`hsv_lo`..`hsv_hi`, each
-  component in [0, 1], hue in turns; a box with lo hue > hi hue wraps through red), back-projected
-  into the world frame;
+- target points: the depth pixels whose colour lies in an HSV box (each component in [0, 1], hue
+  in turns; a box with lo hue > hi hue wraps through red), back-projected into the world frame.
+  The box is `hsv_lo`..`hsv_hi` if given, else the recording's `target_hsv`, else DEFAULT_HSV;
 - tool points: a seeded sample of the mesh surface, posed by T_world_ee @ T_ee_tool;
 
 and the action from consecutive end-effector poses, composed as the paper does until the pivot
@@ -18,6 +19,10 @@ step t and the next kept step t', the SE(3) delta about the pivot that takes the
 pose at t to its pose at t' ([dx, dy, dz] = the pivot's displacement, [rx, ry, rz] the rotation
 vector of R_t' R_t^T, world frame, metres and radians). A tail shorter than `min_translation` is
 dropped. Flow labels follow from it in tfn.data exactly as for simulated demonstrations.
+
+`record-sim` (`record_from_sim`) writes a recording of a task's scripted demonstrator seen by the
+simulator's camera, optionally with the simulator's own dataset of the same episode: the whole
+path, checked against the simulator's truth, without a robot.
 """
 from __future__ import annotations
 
@@ -27,6 +32,7 @@ import os
 import sys
 from dataclasses import dataclass
 
+import gymnasium
 import numpy as np
 
 from fluidsim.transforms import matrix_to_rotvec
@@ -36,6 +42,7 @@ RECORDING_VERSION = 1
 META_FILE = "recording.json"
 STEP_FIELDS = ("rgb", "depth", "K", "T_world_camera", "T_world_ee")
 CLASS_NAMES = ["tool", "target"]
+DEFAULT_HSV = ((0.25, 0.4, 0.2), (0.45, 1.0, 1.0))     # green: the target cup of the PourWater scene
 
 
 class RecordingError(ValueError):
@@ -46,8 +53,8 @@ class RecordingError(ValueError):
 class ConvertOptions:
     min_translation: float = 0.01          # m: composed actions move the pivot at least this far
     tool_points: int = 500                 # samples of the tool mesh surface
-    hsv_lo: tuple = (0.25, 0.4, 0.2)       # HSV box of the target's colour, components in [0, 1]
-    hsv_hi: tuple = (0.45, 1.0, 1.0)
+    hsv_lo: tuple | None = None            # HSV box of the target's colour, components in [0, 1]
+    hsv_hi: tuple | None = None            # (None: the recording's target_hsv, else DEFAULT_HSV)
     max_target_points: int = 1500          # a seeded subsample beyond this many
     seed: int = 0
     action_dims: tuple | None = None       # the dims the policy controls (None: the recording's)
@@ -62,10 +69,22 @@ class ConvertOptions:
         for name in ("tool_points", "max_target_points"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if (self.hsv_lo is None) != (self.hsv_hi is None):
+            raise ValueError("hsv_lo and hsv_hi go together: give both or neither")
         for name in ("hsv_lo", "hsv_hi"):
-            v = np.asarray(getattr(self, name), float)
-            if v.shape != (3,) or not np.all((v >= 0) & (v <= 1)):
-                raise ValueError(f"{name} must be 3 numbers in [0, 1] (hue in turns), got {getattr(self, name)}")
+            if getattr(self, name) is not None:
+                _check_hsv(getattr(self, name), name, ValueError)
+
+
+def _check_hsv(v, where: str, error) -> tuple:
+    """An HSV corner (3 numbers in [0, 1]) as a tuple of floats; else `error` naming `where`."""
+    try:
+        a = np.asarray(v, float) if isinstance(v, (list, tuple, np.ndarray)) else np.zeros(0)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (3,) or not np.all((a >= 0) & (a <= 1)):
+        raise error(f"{where} must be 3 numbers in [0, 1] (hue in turns), got {v!r}")
+    return tuple(float(x) for x in a)
 
 
 # --- reading ---------------------------------------------------------------------------------------
@@ -100,6 +119,11 @@ def read_meta(folder: str) -> dict:
     meta["pivot_tool"] = pivot
     if not (isinstance(meta["steps"], int) and meta["steps"] >= 2):
         raise RecordingError(f"{path}: steps must be an integer of at least 2, got {meta['steps']!r}")
+    if "target_hsv" in meta:
+        box = meta["target_hsv"]
+        if not (isinstance(box, dict) and set(box) == {"lo", "hi"}):
+            raise RecordingError(f"{path}: target_hsv must be {{\"lo\": [h, s, v], \"hi\": [h, s, v]}}, got {box!r}")
+        meta["target_hsv"] = tuple(_check_hsv(box[k], f"{path}: target_hsv.{k}", RecordingError) for k in ("lo", "hi"))
     return meta
 
 
@@ -200,13 +224,15 @@ def convert(folder: str, out: str, options: ConvertOptions | None = None) -> str
     kept = compose(pivots, options.min_translation)
     if len(kept) < 2:
         raise RecordingError(f"{folder}: the pivot never moves {options.min_translation} m: no action to learn")
+    hsv_lo, hsv_hi = ((options.hsv_lo, options.hsv_hi) if options.hsv_lo is not None
+                      else meta.get("target_hsv", DEFAULT_HSV))
     rng = np.random.default_rng(options.seed)
     episode = []
     for a, b in zip(kept[:-1], kept[1:]):
         step, pose = steps[a], poses[a]
         tool = tool_local @ pose[:3, :3].T + pose[:3, 3]
         target = backproject(step["depth"], step["K"], step["T_world_camera"],
-                             hsv_mask(step["rgb"], options.hsv_lo, options.hsv_hi))
+                             hsv_mask(step["rgb"], hsv_lo, hsv_hi))
         if len(target) > options.max_target_points:
             target = target[np.sort(rng.choice(len(target), options.max_target_points, replace=False))]
         quat = _quaternion(pose[:3, :3])
@@ -218,7 +244,7 @@ def convert(folder: str, out: str, options: ConvertOptions | None = None) -> str
     dims = list(meta["action_dims"] if options.action_dims is None else options.action_dims)
     writer = DatasetWriter(out, meta["task"], CLASS_NAMES, dims,
                            {"source": "real", "recording": os.path.abspath(folder),
-                            "min_translation": options.min_translation})
+                            "min_translation": options.min_translation, "target_hsv": [list(hsv_lo), list(hsv_hi)]})
     writer.add_episode(int(meta.get("episode_seed", 0)), episode)
     return out
 
@@ -250,46 +276,82 @@ def _translation(v) -> np.ndarray:
     return t
 
 
-def record_from_sim(task: str, folder: str, seed: int = 0, steps: int | None = None,
-                    t_ee_tool: np.ndarray | None = None, **task_overrides) -> dict:
-    """Write a recording (docs/real.md) of the task's scripted demonstrator from seed `seed`: the
-    observation camera's RGB and depth, its K and pose, the end-effector pose T_world_ee =
-    T_world_tool @ inv(T_ee_tool) per env step, and the tool's mesh (tool.stl). -> {"tool_poses":
-    (T, 4, 4), "pivots": (T, 3), "actions": (T - 1, 6) executed per inner step, "action_repeat"}."""
-    import tasks
+class _FrameRecorder(gymnasium.Wrapper):
+    """Calls `write()` after the reset and after every step, when the env's state is the frame's."""
 
+    def __init__(self, env, write):
+        super().__init__(env)
+        self._write = write
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self._write()
+        return out
+
+    def step(self, action):
+        out = self.env.step(action)
+        self._write()
+        return out
+
+
+def record_from_sim(task: str, folder: str, seed: int = 0, steps: int | None = None,
+                    t_ee_tool: np.ndarray | None = None, target_hsv: tuple | None = None,
+                    dataset: str | None = None, **task_overrides) -> dict:
+    """Write a recording (docs/real.md) of the task's scripted demonstrator from seed `seed`, run
+    for `steps` env steps (default: the task's horizon): per frame (steps + 1 of them, before the
+    first action and after each) the observation camera's RGB and depth (the water drawn only if
+    the task's observation lets it occlude), its K and pose, and the end-effector pose
+    T_world_ee = T_world_tool @ inv(T_ee_tool); once, the tool's mesh (tool.stl) and, if given,
+    the target's HSV box `target_hsv` = (lo, hi) for the converter.
+
+    dataset: also write there the simulator's own dataset of the same episode (tasks.dataset,
+    as tasks.generate records it), to check a conversion against. -> {"tool_poses": (T + 1, 4, 4),
+    "pivots": (T + 1, 3), "actions": (T, 6) executed per inner step, "action_repeat"}."""
+    import tasks
+    from tasks.dataset import DatasetWriter
+    from tasks.generate import record_episode
+
+    if steps is not None:
+        task_overrides["horizon"] = int(steps)
     env = tasks.make(task, **task_overrides)
     unwrapped = env.unwrapped
     t_ee_tool = np.eye(4) if t_ee_tool is None else _rigid(t_ee_tool, "t_ee_tool")
+    hsv = None if target_hsv is None else [list(map(float, target_hsv[0])), list(map(float, target_hsv[1]))]
+    if hsv is not None:
+        ConvertOptions(hsv_lo=tuple(hsv[0]), hsv_hi=tuple(hsv[1]))          # checks the box
     os.makedirs(folder, exist_ok=True)
-    obs, info = env.reset(seed=seed)
-    act = unwrapped.demonstrator()
     observer, camera = unwrapped.observer, unwrapped.observer.camera
-    horizon = steps or int(unwrapped.config["horizon"])
-    poses, pivots, actions = [], [], []
-    for t in range(horizon):
+    poses, pivots = [], []
+
+    def write_frame() -> None:
         observer.renderer.world = unwrapped.world          # the renderer is shared by Worlds of one capacity
-        frame = observer.renderer.render(camera, rgb=True)
+        frame = observer.renderer.render(camera, rgb=True, fluid=observer.water_occludes)
         pose = np.asarray(unwrapped.tool_pose(), np.float64)
+        np.savez(os.path.join(folder, f"step_{len(poses):05d}.npz"), rgb=frame.rgb,
+                 depth=frame.depth.astype(np.float32), K=camera.intrinsics(),
+                 T_world_camera=camera.camera_to_world(), T_world_ee=pose @ np.linalg.inv(t_ee_tool))
         poses.append(pose)
         pivots.append(np.asarray(unwrapped.pivot_world(pose), np.float64))
-        np.savez(os.path.join(folder, f"step_{t:05d}.npz"), rgb=frame.rgb, depth=frame.depth.astype(np.float32),
-                 K=camera.intrinsics(), T_world_camera=camera.camera_to_world(),
-                 T_world_ee=pose @ np.linalg.inv(t_ee_tool))
-        if t + 1 < horizon:
-            obs, _, terminated, truncated, info = env.step(act(obs, info))
-            actions.append(np.asarray(info["action_executed"], np.float64))
-    shape_mesh(unwrapped.world.tools[0]).export(os.path.join(folder, "tool.stl"))     # tool 0: the task's tool
+
+    episode, _ = record_episode(_FrameRecorder(env, write_frame), seed)
+    shape_mesh(unwrapped.world.tools[unwrapped.tool]).export(os.path.join(folder, "tool.stl"))
     pivot_tool = np.linalg.inv(poses[0]) @ np.append(pivots[0], 1.0)
+    spec = unwrapped.spec_info
     meta = {"format": RECORDING_FORMAT, "version": RECORDING_VERSION, "task": task,
-            "action_dims": [int(d) for d in unwrapped.spec_info["action_dims"]], "tool_mesh": "tool.stl",
-            "T_ee_tool": t_ee_tool.tolist(), "pivot_tool": pivot_tool[:3].tolist(), "steps": horizon,
+            "action_dims": [int(d) for d in spec["action_dims"]], "tool_mesh": "tool.stl",
+            "T_ee_tool": t_ee_tool.tolist(), "pivot_tool": pivot_tool[:3].tolist(), "steps": len(poses),
             "episode_seed": int(seed), "source": f"fluidsim: {task} demonstrator, seed {seed}"}
+    if hsv is not None:
+        meta["target_hsv"] = {"lo": hsv[0], "hi": hsv[1]}
     with open(os.path.join(folder, META_FILE), "w") as f:
         json.dump(meta, f, indent=1)
+    if dataset is not None:
+        writer = DatasetWriter(dataset, task, spec["class_names"], spec["action_dims"], task_config=unwrapped.config)
+        writer.add_episode(int(seed), episode)
     env.close()
-    return {"tool_poses": np.array(poses), "pivots": np.array(pivots), "actions": np.array(actions),
-            "action_repeat": int(unwrapped.config["action_repeat"])}
+    return {"tool_poses": np.array(poses), "pivots": np.array(pivots),
+            "actions": np.array([s["action"] for s in episode], np.float64),
+            "action_repeat": int(unwrapped.action_repeat)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -300,19 +362,40 @@ def main(argv: list[str] | None = None) -> int:
     conv.add_argument("out")
     conv.add_argument("--min-translation", type=float, default=ConvertOptions.min_translation)
     conv.add_argument("--tool-points", type=int, default=ConvertOptions.tool_points)
-    conv.add_argument("--hsv-lo", type=float, nargs=3, default=ConvertOptions.hsv_lo)
-    conv.add_argument("--hsv-hi", type=float, nargs=3, default=ConvertOptions.hsv_hi)
     conv.add_argument("--seed", type=int, default=0)
     conv.add_argument("--action-dims", type=int, nargs="+", default=None,
                       help="the dims the policy controls, e.g. 0 1 2 (translation only); default: the recording's")
+    rec = sub.add_parser("record-sim", help="a recording of a task's scripted demonstrator in the simulator")
+    rec.add_argument("task", help="e.g. ScoopBall-4D")
+    rec.add_argument("out")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--steps", type=int, default=None, help="env steps (default: the task's horizon)")
+    rec.add_argument("--dataset", default=None, help="also write the simulator's own dataset of the episode here")
+    rec.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="task config override, YAML value (e.g. scene.water_layers=5); repeatable")
+    for p in (conv, rec):
+        p.add_argument("--hsv-lo", type=float, nargs=3, default=None,
+                       help="the target's HSV box, each in [0, 1] (convert: default the recording's target_hsv, "
+                            "else green; record-sim: written as the recording's target_hsv)")
+        p.add_argument("--hsv-hi", type=float, nargs=3, default=None)
     args = parser.parse_args(argv)
+    hsv_lo = None if args.hsv_lo is None else tuple(args.hsv_lo)
+    hsv_hi = None if args.hsv_hi is None else tuple(args.hsv_hi)
     try:
-        options = ConvertOptions(args.min_translation, args.tool_points, tuple(args.hsv_lo), tuple(args.hsv_hi),
-                                 seed=args.seed, action_dims=None if args.action_dims is None else tuple(args.action_dims))
-        out = convert(args.recording, args.out, options)
-    except (RecordingError, ValueError, FileNotFoundError) as exc:
+        if args.command == "record-sim":
+            from fluidsim.configtools import parse_overrides
+
+            ConvertOptions(hsv_lo=hsv_lo, hsv_hi=hsv_hi)                      # both or neither, in [0, 1]
+            record_from_sim(args.task, args.out, args.seed, args.steps, dataset=args.dataset,
+                            target_hsv=None if hsv_lo is None else (hsv_lo, hsv_hi), **parse_overrides(args.set))
+            out, source = args.out, f"{args.task} seed {args.seed}"
+        else:
+            options = ConvertOptions(args.min_translation, args.tool_points, hsv_lo, hsv_hi, seed=args.seed,
+                                     action_dims=None if args.action_dims is None else tuple(args.action_dims))
+            out, source = convert(args.recording, args.out, options), args.recording
+    except (RecordingError, ValueError, KeyError, FileNotFoundError) as exc:
         parser.error(str(exc))
-    print(f"[tfn.real] {args.recording} -> {out}", file=sys.stderr)
+    print(f"[tfn.real] {source} -> {out}", file=sys.stderr)
     return 0
 
 

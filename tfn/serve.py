@@ -16,7 +16,9 @@ arrays as dtype + shape + bytes; never pickle) with a key `type`:
 
 Every reply has `ok` (bool); a malformed request (unknown type, missing fields, wrong shapes or
 dtypes, NaN, too many points, an oversized message, bytes that are not msgpack) gets `ok: false`
-and an `error` that names what is wrong, and the server keeps serving. Replies that cannot be
+and an `error` that names what is wrong, and the server keeps serving. A message beyond
+SOCKET_LIMIT_FACTOR times the size limit is dropped unread by ZeroMQ instead (so no request makes
+the server hold more than that); its sender gets no reply, and its client times out. Replies that cannot be
 delivered within `reply_timeout_s` (the client went away) are dropped. SIGINT / SIGTERM or
 `PolicyServer.stop()` end the loop cleanly within one `poll_s`.
 """
@@ -38,6 +40,8 @@ ACTION_CONVENTION = ("the tool's SE(3) delta about its pivot per inner step, [dx
                      "dims in action_dims")
 DEFAULT_BIND = "tcp://127.0.0.1:5555"
 DEFAULT_MAX_POINTS = 100_000
+SOCKET_LIMIT_FACTOR = 4
+"""Messages up to this many times `max_message_bytes` are read and refused with an error reply."""
 
 
 def code_version() -> str:
@@ -60,7 +64,7 @@ class PolicyHandler:
         self.requests += 1
         kind = request.get("type")
         handlers = {"info": self.info, "act": self.act, "health": self.health}
-        if kind not in handlers:
+        if not isinstance(kind, str) or kind not in handlers:
             raise wire.WireError(f"unknown request type {kind!r}; valid types: {sorted(handlers)}")
         return handlers[kind](request)
 
@@ -121,6 +125,9 @@ def reply_bytes(handler: PolicyHandler, data: bytes, max_bytes: int) -> bytes:
         return wire.encode({"ok": False, "error": str(exc)})
     except (ValueError, RuntimeError) as exc:       # what the policy refuses (e.g. no tool point)
         return wire.encode({"ok": False, "error": f"the policy could not act: {exc}"})
+    except Exception as exc:                        # a request no check foresaw must not end the server
+        return wire.encode({"ok": False, "error": f"the server could not handle the request "
+                                                  f"({type(exc).__name__}: {exc})"})
 
 
 class PolicyServer:
@@ -136,7 +143,7 @@ class PolicyServer:
         self.context = zmq.Context()
         self.socket = self.context.socket(zmq.REP)
         self.socket.setsockopt(zmq.LINGER, 0)
-        self.socket.setsockopt(zmq.MAXMSGSIZE, self.max_message_bytes)   # bigger ones never arrive
+        self.socket.setsockopt(zmq.MAXMSGSIZE, SOCKET_LIMIT_FACTOR * self.max_message_bytes)  # bigger: dropped
         self.socket.setsockopt(zmq.SNDTIMEO, max(1, int(1e3 * reply_timeout_s)))
         try:
             self.socket.bind(bind)

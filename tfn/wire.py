@@ -8,6 +8,7 @@ the message ("act.points: ..."), so a server can answer it and keep serving.
 """
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -46,11 +47,11 @@ def _decode_array(m: dict, where: str) -> np.ndarray:
     dtype, shape, data = m.get("dtype"), m.get("shape"), m.get("data")
     if dtype not in ARRAY_DTYPES:
         raise WireError(f"{where}: array dtype {dtype!r} is not one of {list(ARRAY_DTYPES)}")
-    if not (isinstance(shape, list) and all(isinstance(s, int) and s >= 0 for s in shape) and len(shape) <= 8):
+    if not (isinstance(shape, list) and all(type(s) is int and s >= 0 for s in shape) and len(shape) <= 8):
         raise WireError(f"{where}: array shape {shape!r} is not a list of at most 8 sizes")
     if not isinstance(data, bytes):
         raise WireError(f"{where}: array data must be bytes, got {type(data).__name__}")
-    expected = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    expected = math.prod(shape) * np.dtype(dtype).itemsize        # Python ints: no overflow
     if len(data) != expected:
         raise WireError(f"{where}: array of shape {shape} and dtype {dtype} needs {expected} bytes, got {len(data)}")
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()

@@ -16,7 +16,10 @@ inference calls) it is paired with, the median of those probes: 1.0 would mean e
 in GEMMs at the machine's best rate. The spread of the probes is in `gemm_gflops_probe_min`.
 
 Serving: the same 2000-point request through tfn.serve on loopback TCP (a server thread, a
-PolicyClient) against act() in process, alternating call by call: `serve_overhead_ms_2000`.
+PolicyClient) against act() in process, alternating call by call: `serve_overhead_ms_2000`, the
+difference of the two medians, carries the inference's jitter; `serve_transport_ms_2000`, the
+median over calls of the round trip less the server's own time on it (`server_ms`), is what the
+wire format, the sockets and the thread hand-offs add.
 """
 from __future__ import annotations
 
@@ -137,9 +140,10 @@ def time_inference(n_points: int, k: int, reps: int, precision: str = "auto",
     return 1e3 * float(np.median(t_act)), 1e3 * float(np.median(t_plan)), 1e3 * float(np.min(t_act)), probes
 
 
-def time_serving(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float]:
+def time_serving(n_points: int, k: int, reps: int, precision: str = "auto") -> tuple[float, float, float]:
     """-> (median ms of act() in process, median ms of the same request through tfn.serve on
-    loopback TCP from a PolicyClient), the two alternating call by call."""
+    loopback TCP from a PolicyClient, median ms of that round trip less the server's time on it),
+    in process and served alternating call by call."""
     import threading
 
     from tfn.client import PolicyClient
@@ -152,7 +156,7 @@ def time_serving(n_points: int, k: int, reps: int, precision: str = "auto") -> t
                           poll_s=0.01)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
-    local, remote = [], []
+    local, remote, transport = [], [], []
     try:
         with PolicyClient(server.endpoint, timeout_s=60) as client:
             for i in range(reps + 2):
@@ -164,11 +168,12 @@ def time_serving(n_points: int, k: int, reps: int, precision: str = "auto") -> t
                 if i >= 2:                                   # two warm-up calls
                     local.append(t1 - t0)
                     remote.append(t2 - t1)
+                    transport.append(t2 - t1 - 1e-3 * client.last_server_ms)
     finally:
         server.stop()
         thread.join(timeout=5)
         server.close()
-    return 1e3 * float(np.median(local)), 1e3 * float(np.median(remote))
+    return tuple(1e3 * float(np.median(t)) for t in (local, remote, transport))
 
 
 def model_flops(n_points: int, k: int, batch: int) -> tuple[float, float]:
@@ -241,7 +246,8 @@ def run(args) -> dict:
         res["train_step_s_2000_fp32"] = time_train_step(2000, 64, args.batch, steps, "fp32")
     (res["infer_ms_2000"], res["infer_plan_ms_2000"], res["infer_ms_2000_best"],
      infer_rates) = time_inference(2000, 64, reps, name, probe=probe)
-    res["serve_inprocess_ms_2000"], res["serve_roundtrip_ms_2000"] = time_serving(2000, 64, reps, name)
+    (res["serve_inprocess_ms_2000"], res["serve_roundtrip_ms_2000"],
+     res["serve_transport_ms_2000"]) = time_serving(2000, 64, reps, name)
     res["serve_overhead_ms_2000"] = res["serve_roundtrip_ms_2000"] - res["serve_inprocess_ms_2000"]
     probes = [gemm_rate(precision.dtype)] + infer_rates + [r for rates in timed.values() for r in rates]
     rate, shape = max(probes, key=lambda p: p[0])
