@@ -235,3 +235,131 @@ def test_loaders_survive_random_and_truncated_bytes(tmp_path):
                 else:
                     DemoDataset(tmp_path).episode(0)
         (tmp_path / name).write_bytes(data)
+
+
+# --- camera images (observation.images: true) ---------------------------------------------------
+SIDE = (6, 8)   # (height, width) of the test images
+
+
+def _image_steps(rng, n_steps=3):
+    steps = _steps(rng, n_steps)
+    for s in steps:
+        s.update(rgb=rng.integers(0, 256, SIDE + (3,)).astype(np.uint8),
+                 depth=np.where(rng.uniform(size=SIDE) < 0.2, 0.0, rng.uniform(0.5, 9.0, SIDE)).astype(np.float32),
+                 seg_class=rng.integers(-1, 3, SIDE).astype(np.int64))
+    return steps
+
+
+def test_images_round_trip(tmp_path):
+    """RGB and classes come back exactly, depth within half a millimetre (uint16 mm storage), the
+    background depth 0 stays 0; the manifest records the size and unit; a dataset without images
+    has no image fields."""
+    from tasks.dataset import DEPTH_UNIT_M
+
+    rng = np.random.default_rng(20)
+    steps = _image_steps(rng)
+    w = DatasetWriter(tmp_path, "T", CLASSES, [0], images=SIDE)
+    assert w.add_episode(4, steps)
+    ds = DemoDataset(tmp_path)
+    assert ds.image_size == SIDE
+    assert ds.manifest["images"] == {"height": 6, "width": 8, "depth_unit_m": DEPTH_UNIT_M}
+    ep = ds.episode(0)
+    assert ep["depth_mm"].dtype == np.uint16 and ep["rgb"].dtype == np.uint8 and ep["seg_class"].dtype == np.int8
+    for t, want in enumerate(steps):
+        got = ds.step(0, t)
+        np.testing.assert_array_equal(got["rgb"], want["rgb"])
+        np.testing.assert_array_equal(got["seg_class"], want["seg_class"])
+        assert got["depth"].dtype == np.float32
+        np.testing.assert_allclose(got["depth"], want["depth"], atol=0.5e-3 + 1e-6, rtol=0)
+        assert np.array_equal(got["depth"] == 0, want["depth"] == 0)
+    plain = tmp_path / "plain"
+    DatasetWriter(plain, "T", CLASSES, [0]).add_episode(0, _steps(rng))
+    assert DemoDataset(plain).image_size is None and "rgb" not in DemoDataset(plain).step(0, 0)
+
+
+def test_class_segmentation_maps_object_ids_to_classes():
+    from tasks.dataset import class_segmentation
+
+    ids = np.array([[0, 1, 4], [5, 2, 4]], np.int32)          # background, floor, tool 0, tool 1, fluid
+    np.testing.assert_array_equal(class_segmentation(ids, (4, 5, 2)), [[-1, -1, 0], [1, 2, 0]])
+    with pytest.raises(ValueError, match="'seg'.*float"):
+        class_segmentation(ids.astype(float), (4, 5, 2))
+
+
+def _bad(steps, t, key, value):
+    steps[t] = {**steps[t], key: value}
+    return steps
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda s: _bad(s, 1, "rgb", s[1]["rgb"][:4]), r"step 1: 'rgb' has shape \(4, 8, 3\), expected \(6, 8, 3\)"),
+    (lambda s: _bad(s, 2, "rgb", s[2]["rgb"] / 255.0), r"step 2: 'rgb' has dtype float64, expected uint8"),
+    (lambda s: _bad(s, 0, "rgb", s[0]["rgb"][..., 0]), r"step 0: 'rgb' has shape \(6, 8\), expected \(H, W, 3\)"),
+    (lambda s: _bad(s, 1, "depth", np.where(np.eye(6, 8) > 0, np.nan, s[1]["depth"])),
+     r"step 1: 'depth' has non-finite"),
+    (lambda s: _bad(s, 2, "depth", -s[2]["depth"] - 1), r"step 2: 'depth' has values outside \[0, 65.535\] m"),
+    (lambda s: _bad(s, 1, "depth", s[1]["depth"].astype(np.uint16)),
+     r"step 1: 'depth' has dtype uint16, expected float metres"),
+    (lambda s: _bad(s, 2, "seg_class", s[2]["seg_class"].T),
+     r"step 2: 'seg_class' has shape \(8, 6\), expected \(6, 8\)"),
+    (lambda s: _bad(s, 1, "seg_class", np.full(SIDE, 3)), r"step 1: 'seg_class' has values outside \[-1, 3\)"),
+    (lambda s: _bad(s, 0, "seg_class", np.full(SIDE, -5)), r"step 0: 'seg_class' has values outside \[-1, 127\]"),
+    (lambda s: [s[0], {k: v for k, v in s[1].items() if k != "depth"}], r"step 1 lacks image fields \['depth'\]"),
+])
+def test_bad_images_are_refused_naming_episode_step_and_field(tmp_path, change, match):
+    """Nothing is written: the error names the episode file, its seed, the step and the field."""
+    w = DatasetWriter(tmp_path, "T", CLASSES, [0], images=SIDE)
+    with pytest.raises(ValueError, match=match) as e:
+        w.add_episode(9, change(_image_steps(np.random.default_rng(21))))
+    assert "episode_00000.npz (seed 9)" in str(e.value)
+    assert DemoDataset(tmp_path).num_episodes == 0 and not (tmp_path / "episode_00000.npz").exists()
+
+
+def test_images_and_manifest_must_agree(tmp_path):
+    rng = np.random.default_rng(22)
+    with pytest.raises(ValueError,
+                       match=r"image arrays \['rgb', 'depth_mm', 'seg_class'\] but the manifest records no images"):
+        DatasetWriter(tmp_path / "a", "T", CLASSES, [0]).add_episode(0, _image_steps(rng))
+    with pytest.raises(ValueError, match=r"missing image arrays .*\(the manifest records 6x8 images\)"):
+        DatasetWriter(tmp_path / "b", "T", CLASSES, [0], images=SIDE).add_episode(0, _steps(rng))
+    with pytest.raises(ValueError, match=r"image size .* \(height, width\)"):
+        DatasetWriter(tmp_path / "c", "T", CLASSES, [0], images=(6, 0))
+    DatasetWriter(tmp_path / "d", "T", CLASSES, [0], images=SIDE).add_episode(0, _image_steps(rng))
+    with pytest.raises(ValueError, match="cannot continue it with images="):
+        DatasetWriter(tmp_path / "d", "T", CLASSES, [0], images=(12, 16))
+    with pytest.raises(ValueError, match="cannot continue it with images=None"):
+        DatasetWriter(tmp_path / "d", "T", CLASSES, [0])
+
+
+@pytest.mark.parametrize("key, change, match", [
+    ("seg_class", lambda a: np.where(np.arange(a.size).reshape(a.shape) == a[0].size + 3, 7, a).astype(np.int8),
+     r"step 1: 'seg_class' has values outside \[-1, 3\)"),
+    ("depth_mm", lambda a: a.astype(np.float32), "'depth_mm' has dtype float32, expected uint16"),
+    ("rgb", lambda a: a[:, :, :4], r"'rgb' has shape \(3, 6, 4, 3\), expected \(3, 6, 8, 3\)"),
+    ("rgb", None, r"missing image arrays \['rgb'\]"),
+])
+def test_corrupt_image_arrays_are_found_by_the_integrity_pass(tmp_path, key, change, match):
+    DatasetWriter(tmp_path, "T", CLASSES, [0], images=SIDE).add_episode(0, _image_steps(np.random.default_rng(23)))
+    f = tmp_path / "episode_00000.npz"
+    with np.load(f) as z:
+        arrays = {k: z[k] for k in z.files}
+    if change is None:
+        del arrays[key]
+    else:
+        arrays[key] = change(arrays[key])
+    np.savez_compressed(f, **arrays)
+    with pytest.raises(ValueError, match=match) as e:
+        DemoDataset(tmp_path).verify()
+    assert "episode_00000.npz" in str(e.value)
+
+
+def test_manifest_image_entry_is_checked(tmp_path):
+    DatasetWriter(tmp_path, "T", CLASSES, [0], images=SIDE).add_episode(0, _image_steps(np.random.default_rng(24)))
+    manifest = tmp_path / "manifest.json"
+    good = json.loads(manifest.read_text())
+    for entry, match in (({"height": 6, "width": 8, "depth_unit_m": 0.0001}, "depth_unit_m 0.0001 is not supported"),
+                         ({"height": "6", "width": 8}, r"'images'.*\(height, width\)")):
+        manifest.write_text(json.dumps({**good, "images": entry}))
+        with pytest.raises(ValueError, match=match) as e:
+            DemoDataset(tmp_path)
+        assert "manifest.json" in str(e.value)

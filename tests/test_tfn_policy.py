@@ -103,11 +103,30 @@ def test_unknown_loss_raises(method):
         build_policy(PolicyConfig(method=method, loss="l1", **SMALL), SPEC3)
 
 
-def _write_demo_dataset(path, clouds, actions, pivots):
-    w = DatasetWriter(path, "PourWater-3D", SPEC3.class_names, [0, 1, 5])
+IMAGE_SIDE = 40   # synthetic camera images (pixels); the image methods' tests resize them to 32
+
+
+def _images(obs, side=IMAGE_SIDE):
+    """Camera-like images of a cloud: an orthographic view along -z over [0, 0.45] m in x and y;
+    per pixel the class of the nearest point (seg_class, -1 where none), its depth (metres, 0 where
+    none) and a colour per class."""
+    px = np.clip((obs["points"][:, :2] / 0.45 * side).astype(int), 0, side - 1)
+    seg = np.full((side, side), -1, np.int8)
+    depth = np.zeros((side, side), np.float32)
+    for (u, v), z, c in sorted(zip(map(tuple, px), 1.0 - obs["points"][:, 2], obs["classes"]), key=lambda e: -e[1]):
+        seg[v, u], depth[v, u] = c, z
+    colours = np.array([[230, 40, 40], [40, 200, 40], [40, 40, 230], [20, 20, 20]], np.uint8)
+    return {"rgb": colours[seg], "depth": depth, "seg_class": seg}
+
+
+def _write_demo_dataset(path, clouds, actions, pivots, images=False):
+    """One single-step episode per cloud; with `images`, the cloud's own images or _images of it."""
+    w = DatasetWriter(path, "PourWater-3D", SPEC3.class_names, [0, 1, 5],
+                      images=(IMAGE_SIDE, IMAGE_SIDE) if images else None)
     for i, (obs, a, piv) in enumerate(zip(clouds, actions, pivots)):
         w.add_episode(i, [{"points": obs["points"], "classes": obs["classes"], "tool_pose": np.eye(4),
-                           "pivot": piv, "action": a, "state": np.zeros(2)}])
+                           "pivot": piv, "action": a, "state": np.zeros(2),
+                           **({k: obs.get(k, v) for k, v in _images(obs).items()} if images else {})}])
     return DemoDataset(path)
 
 
@@ -209,24 +228,31 @@ def test_predict_flow_hook_matches_act():
 
 
 def _config_policy(name: str) -> PolicyConfig:
-    """The `policy:` section of a shipped config (its inherit chain resolved), at test size."""
+    """The `policy:` section of a shipped config (its inherit chain resolved), at test size;
+    `name` may add overrides after a space ("pour3d_directvector-d_cpu policy.loss=pm")."""
     import os
 
     from tfn.config import load_config
+    name, *overrides = name.split()
     path = os.path.join(os.path.dirname(__file__), "..", "configs", f"{name}.yaml")
     cfg = load_config(path, ["policy.max_points=256", "policy.neighbors1=16", "policy.neighbors2=16",
-                             "policy.dropout=0.0"])
+                             "policy.dropout=0.0", "policy.image_size=32", *overrides])
     return cfg.policy
+
+
+IMAGE_CONFIGS = [f"pour3d_directvector-{v}_cpu" for v in ("d", "ds", "rgb", "rgbs", "rgbd", "rgbds")]
 
 
 @pytest.mark.parametrize("name", ["pour3d_toolflownet_cpu", "pour3d_toolflownet-noskip_cpu",
                                   "pour3d_toolflownet-mseaftersvd_cpu", "pour3d_toolflownet-pmbeforesvd_cpu",
                                   "pour3d_toolflownet-noconsistency_cpu", "pour3d_directvector_cpu",
                                   "pour3d_directvector-pm_cpu", "pour3d_densetransformation_cpu",
-                                  "pour3d_densetransformation-pm_cpu"])
+                                  "pour3d_densetransformation-pm_cpu", *IMAGE_CONFIGS,
+                                  "pour3d_directvector-rgbds_cpu policy.loss=pm"])
 def test_each_method_and_ablation_learns(tmp_path, name):
     """Each Table 1 row we ship trains: 60 Adam steps on four clouds with known rigid motions
-    take its loss below half its starting value (the starting loss of a random network is of the
+    (for the image rows: the clouds' synthetic camera images, resized from 40 to 32 pixels) take
+    its loss below half its starting value (the starting loss of a random network is of the
     order of the motion itself; a method that cannot learn stays there)."""
     torch.manual_seed(0)
     rng = np.random.default_rng(5)
@@ -236,7 +262,7 @@ def test_each_method_and_ablation_learns(tmp_path, name):
         clouds.append(_obs(rng, pivot))
         actions.append(np.array([rng.uniform(-4e-3, 4e-3), rng.uniform(-4e-3, 4e-3), 0, 0, 0, rng.uniform(-0.03, 0.03)]))
         pivots.append(pivot)
-    demos = _write_demo_dataset(tmp_path, clouds, actions, pivots)
+    demos = _write_demo_dataset(tmp_path, clouds, actions, pivots, images=name.split()[0] in IMAGE_CONFIGS)
     cfg = _config_policy(name)
     policy = build_policy(cfg, SPEC3)
     batch = collate([s for s in FlowDataset(demos, cfg.max_points, cfg.target_scale, cfg.hierarchy,
@@ -251,3 +277,111 @@ def test_each_method_and_ablation_learns(tmp_path, name):
         opt.step()
         losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < 0.5 * losses[0], (losses[0], losses[-5:])
+
+
+def _image_obs(rng, pivot=(0.25, 0.2, 0.1)):
+    obs = _obs(rng, pivot)
+    return {**obs, **_images(obs)}
+
+
+@pytest.mark.parametrize("image_input, masks", [("depth", False), ("rgbd", True)])
+def test_image_methods_act_as_they_train(tmp_path, image_input, masks):
+    """act(obs) on an observation with images is the action the network predicts for the same
+    step read back from a dataset (depth rounded to millimetres on both paths), in action_dims
+    order; the cloud does not enter it."""
+    rng = np.random.default_rng(11)
+    obs = _image_obs(rng)
+    obs["depth"] = obs["depth"] + np.float32(3e-4)          # sub-millimetre: both paths round it the same
+    demos = _write_demo_dataset(tmp_path, [obs], [np.zeros(6)], [obs["pivot"]], images=True)
+    torch.manual_seed(0)
+    policy = build_policy(PolicyConfig(method="directvector", input=image_input, image_masks=masks, loss="mse",
+                                       image_size=32, max_points=64), SPEC3)
+    policy.eval()
+    with torch.no_grad():
+        trained_on = policy.predict_action(collate([FlowDataset(demos, 64, 250.0)[0]]))[0, [0, 1, 5]].numpy()
+    got = policy.act(obs)
+    assert got.shape == (3,) and got.dtype == np.float32 and np.abs(got).max() > 0
+    np.testing.assert_allclose(got, trained_on, rtol=1e-5, atol=1e-9)
+    other = {**obs, "points": obs["points"][::-1].copy(), "classes": obs["classes"][::-1].copy()}
+    np.testing.assert_allclose(policy.act(other), got, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda o: {k: v for k, v in o.items() if k != "seg_class"}, r"lacks image fields \['seg_class'\]"),
+    (lambda o: {**o, "rgb": o["rgb"].astype(np.float32) / 255}, "'rgb' must be .* uint8"),
+    (lambda o: {**o, "rgb": o["rgb"][:, :20]}, "'depth' has shape"),
+    (lambda o: {**o, "depth": np.where(np.arange(o["depth"].size).reshape(o["depth"].shape) == 7, np.nan,
+                                       o["depth"]).astype(np.float32)}, "'depth' has non-finite"),
+    (lambda o: {**o, "depth": o["depth"] - 1}, r"'depth' has values outside"),
+    (lambda o: {**o, "seg_class": np.full_like(o["seg_class"], 3)},
+     r"'seg_class' must hold integer classes in \[-1, 3\)"),
+])
+def test_image_methods_refuse_bad_images(change, match):
+    policy = build_policy(PolicyConfig(method="directvector", input="rgbd", image_masks=True, loss="mse",
+                                       image_size=32, max_points=64), SPEC3)
+    with pytest.raises(ValueError, match=match):
+        policy.act(change(_image_obs(np.random.default_rng(12))))
+
+
+def test_image_inputs_and_sizes_are_checked():
+    """An unknown input, masks without an image, an image for a cloud-only method, an image too
+    small for the CNN and a loss Direct Vector lacks: each a ValueError that names it."""
+    def build(**kw):
+        return build_policy(PolicyConfig(**{"method": "directvector", "loss": "mse", **kw}), SPEC3)
+
+    with pytest.raises(ValueError, match=r"unknown policy.input 'ir'; valid: \['cloud', 'depth', 'rgb', 'rgbd'\]"):
+        build(input="ir")
+    with pytest.raises(ValueError, match="image_masks .* needs policy.input depth, rgb or rgbd, not 'cloud'"):
+        build(image_masks=True)
+    with pytest.raises(ValueError, match=r"method 'toolflownet' takes point clouds only .* \['directvector'\]"):
+        build(method="toolflownet", loss="pm", input="rgb")
+    with pytest.raises(ValueError, match=r"too small .*\(at least 15x15\)"):
+        build(input="depth", image_size=14)
+    with pytest.raises(ValueError, match="directvector loss must be one of"):
+        build(input="depth", loss="pm_before_svd")
+    policy = build(input="rgb")
+    assert type(policy).__name__ == "ImageDirectVectorPolicy" and policy.method_name == "directvector"
+
+
+def test_image_method_configs_ask_for_images():
+    """An image method without the images task option would train on a dataset without images and
+    roll out in an env without them: the config is refused, naming the option."""
+    import os
+
+    from tfn.config import load_config
+    configs = os.path.join(os.path.dirname(__file__), "..", "configs")
+    with pytest.raises(ValueError, match=r"policy.input 'rgb' learns from camera images: set data.task_overrides"):
+        load_config(os.path.join(configs, "pour3d_directvector_cpu.yaml"), ["policy.input=rgb"])
+    with pytest.raises(ValueError, match=r"unknown policy.input 'rgbx'"):
+        load_config(os.path.join(configs, "pour3d_directvector-rgb_cpu.yaml"), ["policy.input=rgbx"])
+    rgb = os.path.join(configs, "pour3d_directvector-rgb_cpu.yaml")
+    assert load_config(rgb).data.task_overrides == {"observation": {"images": True}}
+    with pytest.raises(ValueError, match="learns from camera images"):
+        load_config(rgb, ["data.task_overrides.observation.images=false"])
+
+
+def test_image_method_parameter_count_is_the_papers():
+    """At the paper's 100x100 input the CNN has the 3.0M parameters of its appendix (Table 9)."""
+    policy = build_policy(PolicyConfig(method="directvector", input="rgb", loss="mse", image_size=100), SPEC3)
+    assert abs(sum(p.numel() for p in policy.parameters()) - 3.0e6) < 0.1e6
+
+
+def test_image_row_configs_choose_their_channels():
+    """The six image rows are Direct Vector configs that differ only in their channels (and run dir)."""
+    import os
+
+    from tfn.config import config_to_dict, load_config
+    from tfn.policies.image_direct_vector import image_channels
+    configs = os.path.join(os.path.dirname(__file__), "..", "configs")
+    want = {"d": ("depth",), "ds": ("depth", "masks"), "rgb": ("rgb",), "rgbs": ("rgb", "masks"),
+            "rgbd": ("rgb", "depth"), "rgbds": ("rgb", "depth", "masks")}
+    base = None
+    for variant, channels in want.items():
+        cfg = load_config(os.path.join(configs, f"pour3d_directvector-{variant}_cpu.yaml"))
+        assert cfg.policy.method == "directvector" and image_channels(cfg.policy) == channels
+        rest = config_to_dict(cfg)
+        for key in ("input", "image_masks"):
+            rest["policy"].pop(key)
+        rest.pop("run_dir")
+        assert base is None or rest == base, variant
+        base = rest

@@ -11,10 +11,10 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from fluidsim.configtools import build, check_range, load_yaml, merge, parse_overrides
+from fluidsim.configtools import build, check_range, expand_dotted, load_yaml, merge, parse_overrides
 
 from .hardware import PRECISIONS
-from .policies import PolicyConfig
+from .policies import PolicyConfig, image_channels
 from .rollout import check_registry_name
 
 
@@ -68,6 +68,7 @@ RANGES = {
     "policy.radius1": (1e-6, None), "policy.radius2": (1e-6, None), "policy.ratio1": (1e-6, 1.0),
     "policy.ratio2": (1e-6, 1.0), "policy.dropout": (0.0, 0.999), "policy.target_scale": (1e-9, None),
     "policy.consistency_weight": (0.0, None), "policy.min_tool_points": (3, None),
+    "policy.image_size": (15, 4096),
     "data.num_demos": (1, None), "data.generate_seed": (0, None),
     "train.epochs": (1, None), "train.batch_size": (1, None), "train.lr": (1e-12, 10.0), "train.seed": (0, None),
     "train.threads": (0, 4096),
@@ -82,6 +83,18 @@ def _check_ranges(cfg: "Config") -> None:
         check_range(key, getattr(getattr(cfg, section), name), low, high)
 
 
+def _check_images_asked(cfg: "Config") -> None:
+    """An image input (policy.input, tfn.policies.image_direct_vector) learns from camera images,
+    which the dataset and the evaluation env hold only with the task option observation.images."""
+    if not image_channels(cfg.policy):       # also refuses an unknown policy.input, naming the valid ones
+        return
+    observation = expand_dotted(cfg.data.task_overrides or {}).get("observation")
+    if not (isinstance(observation, dict) and observation.get("images") is True):
+        raise ValueError(f"policy.input {cfg.policy.input!r} learns from camera images: set "
+                         "data.task_overrides: {observation.images: true} (the dataset and the evaluation env "
+                         "both take it), with a data.path of its own")
+
+
 def config_from_dict(values: dict) -> Config:
     policy = (values or {}).get("policy")
     if isinstance(policy, dict) and "bf16" in policy:
@@ -89,6 +102,7 @@ def config_from_dict(values: dict) -> Config:
                          "hardware has it, else fp32), fp32 or bf16")
     cfg = build(Config, values or {})
     _check_ranges(cfg)
+    _check_images_asked(cfg)
     cfg.data.generator = check_registry_name(cfg.data.generator, "data.generator")
     cfg.eval.env_factory = check_registry_name(cfg.eval.env_factory, "eval.env_factory")
     if cfg.policy.precision not in PRECISIONS:

@@ -9,6 +9,11 @@ R* = exp(a_r), t0* = pivot + a_t - R* pivot; the flow label is fluidsim.pointclo
 
 With a `Hierarchy`, each sample also carries its PointNet++ plan (sampling and neighbour indices),
 computed once and cached in memory (int16/int32), since it depends only on the cloud.
+
+A dataset with camera images (tasks.dataset.IMAGE_ARRAYS) adds them to every sample as the image
+methods read them, the same at rollout (`obs_images`): `rgb` (H, W, 3) uint8, `depth` (H, W)
+float32 metres (0 = background; at rollout rounded to the dataset's millimetres), `seg_class`
+(H, W) int8 class index per pixel, -1 for none of the classes.
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ from fluidsim.transforms import delta_motion
 from .networks import Hierarchy, build_plan, collate_plans
 
 TOOL_CLASS = 0
+IMAGE_KEYS = ("rgb", "depth", "seg_class")
 
 
 def prepare_cloud(points: np.ndarray, classes: np.ndarray, num_classes: int, max_points: int,
@@ -62,13 +68,20 @@ class FlowDataset(torch.utils.data.Dataset):
         hierarchy: if given, each sample carries its cached PointNet++ plan.
         segmentation: the plan includes the feature propagation neighbours.
         episodes: indices of the episodes to use (default all).
+        images: add the camera images (IMAGE_KEYS) to each sample; None: when the dataset has them.
 
     A sample: pos (M, 3), x (M, C) one-hot, tool (M,) bool, flow (M, 3) scaled label, pivot (3,),
-    action (6,) metres/radians, rot_gt (3, 3), t_gt (3,) (q -> R q + t0 in metres), plan (dict).
+    action (6,) metres/radians, rot_gt (3, 3), t_gt (3,) (q -> R q + t0 in metres), plan (dict);
+    with images also rgb (H, W, 3) uint8, depth (H, W) float32 metres, seg_class (H, W) int8.
     """
 
     def __init__(self, demos, max_points: int, scale: float, hierarchy: Hierarchy | None = None,
-                 segmentation: bool = True, episodes: Sequence[int] | None = None):
+                 segmentation: bool = True, episodes: Sequence[int] | None = None, images: bool | None = None):
+        has_images = getattr(demos, "image_size", None) is not None
+        if images and not has_images:
+            raise ValueError(f"{getattr(demos, 'path', 'the dataset')}: has no camera images; record one with "
+                             "the task option observation.images: true (into a folder of its own)")
+        self.images = has_images if images is None else bool(images)
         self.demos = demos
         self.num_classes = len(demos.class_names)
         self.max_points, self.scale = int(max_points), float(scale)
@@ -98,6 +111,8 @@ class FlowDataset(torch.utils.data.Dataset):
             "rot_gt": torch.from_numpy(rot.astype(np.float32)),
             "t_gt": torch.from_numpy(t0.astype(np.float32)),
         }
+        if self.images:
+            sample.update({key: torch.from_numpy(np.ascontiguousarray(step[key])) for key in IMAGE_KEYS})
         if self.hierarchy is not None:
             if k not in self._plans:
                 plan = build_plan(pos[None], torch.tensor([len(pts)]), self.hierarchy, self.segmentation)
@@ -108,7 +123,8 @@ class FlowDataset(torch.utils.data.Dataset):
 
 def collate(samples: list[dict]) -> dict:
     """Pad a list of samples into a batch: pos (B, N, 3), x (B, N, C), tool (B, N), flow (B, N, 3),
-    counts (B,), pivot (B, 3), action (B, 6), rot_gt (B, 3, 3), t_gt (B, 3), plan (dict)."""
+    counts (B,), pivot (B, 3), action (B, 6), rot_gt (B, 3, 3), t_gt (B, 3), plan (dict); with
+    images rgb (B, H, W, 3), depth (B, H, W), seg_class (B, H, W)."""
     counts = torch.tensor([len(s["pos"]) for s in samples])
     n = int(counts.max())
 
@@ -121,7 +137,7 @@ def collate(samples: list[dict]) -> dict:
 
     batch = {key: pad(key) for key in ("pos", "x", "tool", "flow")}
     batch["counts"] = counts
-    for key in ("pivot", "action", "rot_gt", "t_gt"):
+    for key in ("pivot", "action", "rot_gt", "t_gt") + (IMAGE_KEYS if "rgb" in samples[0] else ()):
         batch[key] = torch.stack([s[key] for s in samples])
     if "plan" in samples[0]:
         batch["plan"] = collate_plans([s["plan"] for s in samples])
@@ -147,3 +163,30 @@ def obs_to_batch(obs: dict, num_classes: int, max_points: int) -> dict:
         "counts": torch.tensor([len(pts)]),
         "pivot": torch.from_numpy(np.asarray(obs["pivot"], np.float32).reshape(3))[None],
     }
+
+
+def obs_images(obs: dict, num_classes: int) -> dict:
+    """The camera images of one observation as a batch of one (IMAGE_KEYS, the layout FlowDataset
+    gives): checked, depth rounded to the dataset format's unit so that a policy sees at rollout
+    exactly what a recorded dataset would hold. ValueError naming the field otherwise; `seg_class`
+    comes from the env made by tfn.rollout.make_env (its object ids mapped to classes)."""
+    from tasks.dataset import NO_CLASS, depth_from_storage, depth_to_storage
+
+    missing = [k for k in IMAGE_KEYS if k not in obs]
+    if missing:
+        hint = (" (the env's object ids 'seg' are mapped to classes by envs made with tfn.rollout.make_env)"
+                if "seg_class" in missing and "seg" in obs else
+                " (make the env with the task option observation.images: true)")
+        raise ValueError(f"observation lacks image fields {missing} (has {sorted(obs)}){hint}")
+    rgb, depth, seg = (np.asarray(obs[k]) for k in IMAGE_KEYS)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"observation 'rgb' must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    for key, a in (("depth", depth), ("seg_class", seg)):
+        if a.shape != rgb.shape[:2]:
+            raise ValueError(f"observation '{key}' has shape {a.shape}, expected {rgb.shape[:2]} as 'rgb'")
+    if seg.dtype.kind not in "iu" or (seg.size and (seg.min() < NO_CLASS or seg.max() >= num_classes)):
+        raise ValueError(f"observation 'seg_class' must hold integer classes in [{NO_CLASS}, {num_classes}), "
+                         f"got {seg.dtype} in [{seg.min()}, {seg.max()}]")
+    depth = depth_from_storage(depth_to_storage(depth, "observation"))
+    return {"rgb": torch.from_numpy(np.ascontiguousarray(rgb))[None], "depth": torch.from_numpy(depth)[None],
+            "seg_class": torch.from_numpy(seg.astype(np.int8))[None]}

@@ -2,7 +2,10 @@
 
 The env is made by a registered factory (default "tasks": `tasks.make`) called as
 `factory(task_name, **task_overrides)`. An episode ends when the env says terminated or truncated
-(or after `max_steps` when given); its success is `info["success"]` of the last step.
+(or after `max_steps` when given); its success is `info["success"]` of the last step. An env whose
+observation has the renderer's object-id image `seg` (task option `observation.images: true`) is
+wrapped (ClassSegmentation) so that its observations also carry `seg_class`, the class index per
+pixel that the datasets record and the image methods read.
 
 Trust model: configs, checkpoints and datasets are data, and data never selects code. They name
 an env factory or a dataset generator by a registered name; the code behind a name is whatever
@@ -97,8 +100,54 @@ def spec_field(spec_info, key: str):
 
 
 def make_env(factory: str, task: str, overrides: dict | None = None, **extra):
-    """The env of `task` from the registered factory named `factory`."""
-    return env_factory(factory)(task, **dict(overrides or {}), **extra)
+    """The env of `task` from the registered factory named `factory` (with ClassSegmentation
+    where its observation has an object-id image)."""
+    env = env_factory(factory)(task, **dict(overrides or {}), **extra)
+    return ClassSegmentation.wrap_if_needed(env)
+
+
+class ClassSegmentation:
+    """Wraps an env whose observations hold `seg` (object ids per pixel) and whose observer maps
+    classes to objects (`env.unwrapped.observer.spec.objects`): every observation also gets
+    `seg_class` (H, W) int8, the class index per pixel, -1 for none of the classes
+    (tasks.dataset.class_segmentation, as the dataset generator records it). Everything else is
+    the wrapped env's."""
+
+    def __init__(self, env, objects):
+        from gymnasium import spaces
+
+        self.env, self.objects = env, tuple(int(o) for o in objects)
+        space = env.observation_space
+        h, w = space["seg"].shape
+        self.observation_space = spaces.Dict({**space.spaces, "seg_class": spaces.Box(
+            -1, len(self.objects) - 1, (h, w), np.int8)})
+
+    @classmethod
+    def wrap_if_needed(cls, env):
+        space = getattr(getattr(env, "observation_space", None), "spaces", None)
+        observer = getattr(getattr(env, "unwrapped", env), "observer", None)
+        objects = getattr(getattr(observer, "spec", None), "objects", None)
+        if space is None or "seg" not in space or "seg_class" in space or objects is None:
+            return env
+        return cls(env, objects)
+
+    def _observe(self, obs: dict) -> dict:
+        from tasks.dataset import class_segmentation
+
+        return {**obs, "seg_class": class_segmentation(obs["seg"], self.objects)}
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        return self._observe(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._observe(obs), reward, terminated, truncated, info
+
+    def __getattr__(self, name):
+        if name == "env":        # not yet set (unpickling): no recursion through __getattr__
+            raise AttributeError(name)
+        return getattr(self.env, name)
 
 
 def run_episodes(env, act: Callable, seeds: Sequence[int], max_steps: int = 0,

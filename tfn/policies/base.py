@@ -61,6 +61,9 @@ class PolicyConfig:
     consistency_weight: float = 0.1  # lambda of Eq. 4 (paper: 0.1; 0.5 best for PourWater-3D)
     min_tool_points: int = 3         # fewer tool points: the SVD reports a degenerate cloud
     precision: str = "auto"          # MLP arithmetic: "auto" (bf16 where native, else fp32), "fp32", "bf16"
+    input: str = "cloud"             # "cloud"; directvector also "depth", "rgb", "rgbd": a CNN on camera images
+    image_masks: bool = False        # image inputs: add one binary segmentation mask per class (the "+S" rows)
+    image_size: int = 128            # image inputs: the CNN's square input in pixels (images are resized to it)
 
     @property
     def hierarchy(self) -> Hierarchy:
