@@ -151,6 +151,21 @@ def test_a_file_of_another_format_is_refused(tmp_path):
         checkpoint.load_raw(str(tmp_path / "bad.pt"))
 
 
+def test_a_run_directory_written_before_a_key_existed_resumes(tmp_path):
+    """A run whose stored config (config.yaml and latest.pt's) lacks a key added since, at its
+    default, holds the same config: it resumes instead of being refused."""
+    path = _config(tmp_path, epochs=1)
+    assert tfn_train.main(["--config", path]) == 0
+    run = tmp_path / "run"
+    stored = yaml.safe_load((run / "config.yaml").read_text())
+    del stored["policy"]["image_size"]
+    (run / "config.yaml").write_text(yaml.safe_dump(stored))
+    payload = checkpoint.load_raw(str(run / "latest.pt"))
+    del payload["config"]["policy"]["image_size"]
+    torch.save(payload, run / "latest.pt")
+    assert tfn_train.main(["--config", path]) == 0
+
+
 def test_a_run_directory_refuses_another_config(tmp_path):
     tfn_train.main(["--config", _config(tmp_path, epochs=1)])
     with pytest.raises(ValueError, match="another config"):

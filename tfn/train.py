@@ -23,7 +23,7 @@ import torch
 import yaml
 
 from . import checkpoint
-from .config import Config, config_to_dict, load_config
+from .config import Config, config_from_dict, config_to_dict, load_config
 from .data import FlowDataset, collate, to_device
 from .hardware import cpu_model
 from .policies import TaskSpec, build_policy
@@ -125,6 +125,16 @@ def _metrics_epoch(line: str) -> float:
         return math.inf
 
 
+def with_defaults(config_dict: dict) -> dict:
+    """A stored config with the defaults of keys added since it was written filled in (as a
+    config written today would hold them); returned as stored when it no longer validates, so
+    that the comparison names what differs."""
+    try:
+        return config_to_dict(config_from_dict(config_dict))
+    except (ValueError, TypeError):  # ConfigError is a ValueError
+        return config_dict
+
+
 def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
     """Refuse a run directory that holds a started run (config.yaml and latest.pt) of another
     config, naming the differing keys: resuming it would mix two experiments."""
@@ -138,6 +148,7 @@ def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(old, dict):
         raise ValueError(f"{path}: not a config mapping; use another run_dir")
+    old = with_defaults(old)
     if old != config_dict:
         raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
                          f"{differing_keys(old, config_dict)}); use another run_dir")
@@ -222,7 +233,7 @@ class Workspace:
                    if k not in payload]
         if missing:
             raise ValueError(f"{path}: not a resumable checkpoint (it lacks {missing}); use another run_dir")
-        if payload["config"] != self.config_dict:
+        if with_defaults(payload["config"]) != self.config_dict:
             raise ValueError(f"{path}: this checkpoint was made by a run with another config (differs in "
                              f"{differing_keys(payload['config'], self.config_dict)}); use another run_dir")
         checkpoint.load_weights(self.policy, payload)
