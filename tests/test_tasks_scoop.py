@@ -208,7 +208,7 @@ def test_the_ball_floats_as_archimedes_predicts():
             sub = math.pi * dd * dd * (3 * r - dd) / 3
             level = u.wall + (volume + sub) / u.inner ** 2
         fractions.append(sub / (4 / 3 * math.pi * r ** 3))
-    assert abs(float(np.mean(w.ball_velocity()))) < 0.05
+    assert float(np.linalg.norm(w.ball_velocity())) < 0.05   # at rest (m/s): the speed, not a component mean
     assert abs(np.mean(fractions) - 0.5) < 0.15, np.mean(fractions)
 
 
