@@ -19,9 +19,10 @@ $(STAMP): pyproject.toml scripts/install_system_deps.sh | $(PYTHON)
 
 install: $(STAMP)
 
-## The main job: the scripted pouring demonstrator, writing a video and printing its success.
+## The main job: the scripted pouring demonstrator, writing a video (and a PNG of 8 of its frames,
+## the still the README shows) and printing its success.
 demo: $(STAMP)
-	$(PYTHON) -m tasks.pour --demo --dof 3 --seed 0 --episodes 1 --out out/demo
+	$(PYTHON) -m tasks.pour --demo --dof 3 --seed 0 --episodes 1 --out out/demo --still
 
 ## Everything but the tests marked slow (keeps under 15 minutes on a 2-vCPU machine).
 test: $(STAMP)

@@ -12,6 +12,9 @@ Outputs, all (H, W) with row 0 at the top (pixel convention of `fluidsim.camera`
   tool k (World tool index) = `tool_id(k)` = 4 + k.
 - rgb: uint8 (H, W, 3), Lambert + ambient shading under a fixed light, one colour per object.
 
+Video frames (`video_frame`) come in one of `VIDEO_STYLES`: "solid", the rgb image above, or
+"liquid" (`fluidsim.liquid`): the water as a smooth refracting surface, the tools as glass.
+
 Stages (one kernel each): `splat_particles` (per particle: exact ray-sphere depth on the pixels its
 silhouette covers, depth-tested with a 64-bit atomic min over (depth bits, particle index), so the
 result does not depend on thread order), `trace_solids` (per pixel: floor, ball, then the tools,
@@ -39,6 +42,7 @@ _BASE_COLOURS = [(0.62, 0.64, 0.66), (0.16, 0.45, 0.92), (0.98, 0.55, 0.10)]
 _TOOL_COLOURS = [(0.85, 0.22, 0.22), (0.25, 0.72, 0.30), (0.62, 0.35, 0.80), (0.90, 0.80, 0.20),
                  (0.20, 0.75, 0.78), (0.85, 0.45, 0.65), (0.55, 0.45, 0.30), (0.45, 0.55, 0.60)]
 _SKY = (0.80, 0.86, 0.92)
+VIDEO_STYLES = ("liquid", "solid")   # the looks of `Renderer.video_frame`
 _EMPTY_KEY = 0x7FFFFFFFFFFFFFFF  # no particle covers the pixel
 _MAX_TRACE_STEPS = 128
 
@@ -117,6 +121,7 @@ class Renderer:
                                             for k in range(n_colours - ID_TOOL0)]
         self.palette.from_numpy(np.asarray(colours, np.float32))
         self._bounds_for: tuple = ()
+        self._liquid = None   # the liquid-style renderer, built on first use
         self.fluid_key.from_numpy(np.full(shape, _EMPTY_KEY, np.int64))  # `compose` resets what a frame used
 
     # --- host side ------------------------------------------------------------------------------
@@ -144,6 +149,17 @@ class Renderer:
         colour = np.empty((h, w, 3), np.uint8) if rgb else np.empty((1, 1, 3), np.uint8)
         self.compose(w, h, r_cw, eye, f, cx, cy, self.particle_radius, int(rgb), depth, ids, colour)
         return Frame(depth=depth, ids=ids, rgb=colour if rgb else None, camera=camera)
+
+    def video_frame(self, camera: Camera, style: str = "liquid") -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the world as `camera` sees it, in a style of VIDEO_STYLES."""
+        if style == "solid":
+            return self.render(camera, rgb=True).rgb
+        if style == "liquid":
+            if self._liquid is None:
+                from .liquid import LiquidRenderer
+                self._liquid = LiquidRenderer(self)
+            return self._liquid.render(camera)
+        raise ValueError(f"unknown video style {style!r}; valid styles: {', '.join(VIDEO_STYLES)}")
 
     def _upload_bounds(self) -> None:
         tools = tuple(self.world.tools)

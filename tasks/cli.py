@@ -1,12 +1,14 @@
 """The command line every task shares: run its demonstrator (`--demo`) or write a dataset (`--generate N`).
 
-    python -m tasks.<module> --demo [--dof D] [--seed S] [--episodes N] [--out DIR] [--overlay] [--json]
+    python -m tasks.<module> --demo [--dof D] [--seed S] [--episodes N] [--out DIR] [--overlay] [--still] [--json]
     python -m tasks.<module> --generate N [--dof D] [--out DIR] [--seed S] [--json]
 
 A task family (`FAMILIES`: PourWater with dof 3|6, ScoopBall with dof 4|6) names its tasks
 "<family>-<dof>D". --demo writes DIR/<family>_<dof>d_seed<S>.mp4 per episode (the task's video
-camera; GIF if MP4 cannot be written; --overlay draws the observed cloud in class colours and
-the executed action's tool flow as arrows on every frame), prints each episode's success and the
+camera and style, one frame per env step, each captioned with the step, the task's measures and
+success; GIF if MP4 cannot be written; --overlay draws the observed cloud in class colours and
+the executed action's tool flow as arrows on every frame; --still also writes a PNG of 8 of its
+frames beside it, DIR/<family>_<dof>d_seed<S>.png), prints each episode's success and the
 task's own measures (its env class's `episode_report`), then a summary; with --json the last line
 is one JSON object: task, episodes, seed, success_rate, mean_<measure> (the env's
 `summary_mean`), seconds_per_episode and the per-episode list. Episode i uses seed S + i.
@@ -42,6 +44,8 @@ def _parser(family: str) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help=f"output folder (default out/demo or data/{family}-<dof>D)")
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
     p.add_argument("--no-video", action="store_true", help="--demo: skip the videos (faster)")
+    p.add_argument("--still", action="store_true",
+                   help="--demo: also write a PNG of 8 frames of each video beside it (a storyboard)")
     p.add_argument("--overlay", action="store_true",
                    help="--demo: draw the point cloud and the tool flow (x10) on the video frames")
     p.add_argument("--stop-on-success", action="store_true",
@@ -66,22 +70,23 @@ def parse_set(items) -> dict:
 
 def _overlay(frames: list, steps: list, camera) -> list:
     """frames[t] shows the state steps[t] acted from; draw its cloud and executed flow on it."""
-    from .overlay import overlay_step
+    from .overlay import dot_radius, overlay_step
 
     out = list(frames)
     for t, step in enumerate(steps):
-        out[t] = overlay_step(frames[t], camera, step, step["action"], scale=OVERLAY_FLOW_SCALE)
+        out[t] = overlay_step(frames[t], camera, step, step["action"], scale=OVERLAY_FLOW_SCALE,
+                              radius=dot_radius(frames[t].shape[0]))
     return out
 
 
 def run_demo(task: str, seed: int, episodes: int, out_dir: str | None, video: bool, overrides: dict,
-             overlay: bool = False, stop_on_success: bool = False) -> dict:
+             overlay: bool = False, stop_on_success: bool = False, still: bool = False) -> dict:
     """Run the demonstrator of `task` on seeds seed .. seed + episodes - 1; -> the JSON summary."""
     import tasks
     from .generate import record_episode
-    from .video import write_video
+    from .video import CaptionRecorder, write_storyboard, write_video
 
-    env = tasks.make(task, **overrides)
+    env = CaptionRecorder(tasks.make(task, **overrides))
     report = tuple(getattr(env.unwrapped, "episode_report", ()))
     mean_key = getattr(env.unwrapped, "summary_mean", None)
     fps = env.metadata["render_fps"]
@@ -100,8 +105,10 @@ def run_demo(task: str, seed: int, episodes: int, out_dir: str | None, video: bo
         if frames and overlay:
             frames = _overlay(frames, steps, env.unwrapped.observer.video_camera)
         if frames:
-            r["video"] = write_video(os.path.join(out_dir, f"{task.lower().replace('-', '_')}_seed{s}.mp4"),
-                                     frames, fps)
+            stem = os.path.join(out_dir, f"{task.lower().replace('-', '_')}_seed{s}")
+            r["video"] = write_video(stem + ".mp4", frames, fps, captions=env.captions)
+            if still:
+                r["still"] = write_storyboard(stem + ".png", frames, env.captions)
         results.append(r)
         measures = "".join(f" {label}={r[key]:.3f}" for key, label in report)
         print(f"episode {i} seed {s}: success={r['success']}{measures} "
@@ -125,7 +132,7 @@ def main(family: str, argv=None) -> int:
     overrides = parse_set(args.set)
     if args.demo:
         summary = run_demo(task, args.seed, args.episodes, args.out or "out/demo", not args.no_video, overrides,
-                           overlay=args.overlay, stop_on_success=args.stop_on_success)
+                           overlay=args.overlay, stop_on_success=args.stop_on_success, still=args.still)
         print(f"{task}: success {summary['success_rate']:.3f} over {summary['episodes']} episode(s), "
               f"{summary['seconds_per_episode']:.1f} s per episode")
         if args.json:

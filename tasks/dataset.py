@@ -256,6 +256,19 @@ def image_size(manifest: Mapping) -> tuple[int, int] | None:
     return None if entry is None else (int(entry["height"]), int(entry["width"]))
 
 
+VIDEO_ONLY_OBSERVATION_KEYS = ("video_camera", "video_size")
+"""Observation settings that shape only the videos, never what a policy sees (`video_size`: the
+name older datasets used for the video resolution)."""
+
+
+def without_video_settings(task_config: Mapping) -> dict:
+    """task_config without its VIDEO_ONLY_OBSERVATION_KEYS: what a dataset's steps depend on."""
+    out = dict(task_config)
+    if isinstance(out.get("observation"), Mapping):
+        out["observation"] = {k: v for k, v in out["observation"].items() if k not in VIDEO_ONLY_OBSERVATION_KEYS}
+    return out
+
+
 def config_hash(task_config: Mapping) -> str:
     """A short hash of a task configuration (canonical JSON), recorded in the manifest."""
     import hashlib
@@ -306,8 +319,9 @@ class DatasetWriter:
                 raise ValueError(f"{manifest_path}: existing dataset has images={self.manifest.get('images')!r}, "
                                  f"cannot continue it with images={images!r}")
             if task_config is not None:
-                made = json.loads(json.dumps(self.manifest.get("task_config", {}), default=list))
-                now = json.loads(json.dumps(dict(task_config), default=list))
+                # the video settings shape no step: a dataset continues across them
+                made = json.loads(json.dumps(without_video_settings(self.manifest.get("task_config", {})), default=list))
+                now = json.loads(json.dumps(without_video_settings(task_config), default=list))
                 if made != now:
                     raise ValueError(f"{manifest_path}: existing dataset was made with another task config "
                                      f"(differs in {differing_keys(made, now)}); continue it with the same "

@@ -5,6 +5,9 @@ The cloud comes from `fluidsim`'s camera (depth + object ids, back-projected, at
 is the controlled tool. Water may be the ground-truth particle positions (`water: particles`, the
 paper's PourWater setting) or what the camera sees (`water: camera`). World frame, metres, float32.
 
+Videos (`Observer.video_frame`) are drawn by the video camera (`video_camera`: its own pose,
+size and style, see `make_video_camera`); they never change what is observed.
+
 Also here: the Gymnasium spaces of variable-size clouds (no padding: a cloud has M <= max_points).
 """
 from __future__ import annotations
@@ -13,11 +16,13 @@ import numpy as np
 from gymnasium import spaces
 
 from fluidsim.camera import Camera
+from fluidsim.configtools import ConfigError
 from fluidsim.pointcloud import CloudSpec, build_cloud
-from fluidsim.render import renderer_for
+from fluidsim.render import VIDEO_STYLES, renderer_for
 
 OBSERVATION_KEYS = ("camera", "video_camera", "max_points", "water", "water_occludes", "tool_mode",
-                    "allow_empty_tool", "images", "video_size")
+                    "allow_empty_tool", "images")
+VIDEO_SIZE_RANGE = (16, 4096)   # pixels per side of a video frame; even, for MP4's 4:2:0 colour
 
 
 class CloudSpace(spaces.Space):
@@ -46,15 +51,39 @@ class CloudSpace(spaces.Space):
         return f"CloudSpace(M<={self.max_points}, tail={self.tail}, dtype={self.dtype})"
 
 
-def make_camera(cfg: dict, width: int | None = None, height: int | None = None) -> Camera:
+def make_camera(cfg: dict) -> Camera:
     """The task camera from its config: `look_at` (with an optional `up`, needed looking straight
     down) or FleX `yaw`/`pitch` (rad), fov, size."""
-    w, h = int(width or cfg["width"]), int(height or cfg["height"])
+    w, h = int(cfg["width"]), int(cfg["height"])
     if "look_at" in cfg:
         return Camera(tuple(cfg["position"]), tuple(cfg["look_at"]), float(cfg["fov_y_deg"]), w, h,
                       up=tuple(cfg.get("up", (0.0, 1.0, 0.0))))
     return Camera.from_angles(tuple(cfg["position"]), float(cfg["yaw"]), float(cfg["pitch"]),
                               float(cfg["fov_y_deg"]), w, h)
+
+
+def make_video_camera(cfg: dict) -> tuple[Camera, str]:
+    """(camera, style) of the videos from `observation.video_camera` (None: the observation camera
+    `camera`, style liquid): a camera config as `make_camera` reads it, whose width and height are
+    the frame size (even, in VIDEO_SIZE_RANGE) and whose `style` is one of
+    `fluidsim.render.VIDEO_STYLES`. A setting that cannot be rendered is a ConfigError naming it."""
+    where = "observation.video_camera" if cfg.get("video_camera") else "observation.camera"
+    video = dict(cfg.get("video_camera") or cfg["camera"])
+    style = video.pop("style", "liquid")
+    if style not in VIDEO_STYLES:
+        raise ConfigError(f"config key '{where}.style' must be one of {', '.join(VIDEO_STYLES)}, got {style!r}")
+    lo, hi = VIDEO_SIZE_RANGE
+    for key in ("width", "height"):
+        value = video.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi or value % 2:
+            raise ConfigError(f"config key '{where}.{key}' must be an even number of pixels in [{lo}, {hi}], "
+                              f"got {value!r}")
+    try:
+        return make_camera(video), style
+    except KeyError as e:
+        raise ConfigError(f"config key '{where}' lacks {e}: give position with look_at, or yaw and pitch") from None
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"config key '{where}' is not a camera that can render: {e}") from None
 
 
 class Observer:
@@ -71,11 +100,10 @@ class Observer:
             raise ValueError(f"observation.water must be 'particles' or 'camera', got {cfg['water']!r}")
         self.world, self.cfg = world, cfg
         self.camera = make_camera(cfg["camera"])
-        size = int(cfg["video_size"])
-        # Videos may use another view than the observation camera (a larger, frontal one);
-        # without `video_camera` they use the observation camera.
-        self.video_camera = make_camera(cfg.get("video_camera") or cfg["camera"], size, size)
-        self.renderer = renderer_for(world, max(size, self.camera.width), max(size, self.camera.height))
+        # Videos may use another view than the observation camera (a larger, frontal one).
+        self.video_camera, self.video_style = make_video_camera(cfg)
+        self.renderer = renderer_for(world, max(self.video_camera.width, self.camera.width),
+                                     max(self.video_camera.height, self.camera.height))
         self.spec = CloudSpec(objects=tuple(objects), max_points=int(cfg["max_points"]),
                               water_from_particles=(cfg["water"] == "particles" and water_id in objects),
                               tool_mode=cfg["tool_mode"], allow_empty_tool=bool(cfg["allow_empty_tool"]))
@@ -117,6 +145,6 @@ class Observer:
         return self.renderer.render(self.camera, rgb=self.images, fluid=self.water_occludes)
 
     def video_frame(self) -> np.ndarray:
-        """(S, S, 3) uint8 RGB of the video camera."""
+        """(H, W, 3) uint8 RGB of the video camera, in the video style."""
         self.renderer.world = self.world
-        return self.renderer.render(self.video_camera, rgb=True).rgb
+        return self.renderer.video_frame(self.video_camera, self.video_style)

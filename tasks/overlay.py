@@ -16,17 +16,19 @@ Every function returns a new (H, W, 3) uint8 array and leaves its input untouche
     frame = overlay_flow(frame, camera, tool_points, flow, scale=10.0, color=FLOW_COLORS["ground_truth"])
     frame = overlay_step(frame, camera, step, step["action"], scale=10.0)     # cloud + flow of an action
     frame = overlay_prediction(frame, camera, policy.predict_flow(obs), scale=10.0)   # policy's flows
+    frame = overlay_caption(frame, "step 12/100  in_target 0.310  success no")        # a text line
 
 An arrow goes from a point p to p + scale * flow (scale is unitless: metres drawn per metre of
 flow). Cloud points are painted far to near, so the nearest point covers the others; arrows are
-drawn after the cloud, over everything (no depth test).
+drawn after the cloud, over everything (no depth test). A caption is one line of white text on a
+dark band across the top of the frame, its height a fixed fraction of the frame's.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 from fluidsim.camera import Camera
 from fluidsim.pointcloud import tool_flow
@@ -54,6 +56,9 @@ HEAD_MIN_PX, HEAD_MAX_PX = 2.0, 8.0   # arrowhead length bounds at thickness 1 (
 # Arrow shafts are clipped to the frame grown by this margin (pixels) before PIL draws them: a
 # point near the camera plane projects to coordinates too large for PIL's integer rasteriser.
 CLIP_MARGIN_PX = 2.0
+CLOUD_DOT_ROWS = 240.0       # rollout videos draw cloud dots of radius frame height / this (px)
+CAPTION_HEIGHT = 1.0 / 18.0   # caption band height / frame height (27 pixels at 480)
+CAPTION_BAND_ALPHA = 0.6      # opacity of the band behind the caption's text
 
 
 def class_colors(classes, colors=None) -> np.ndarray:
@@ -64,6 +69,12 @@ def class_colors(classes, colors=None) -> np.ndarray:
     if classes.size and classes.min() < 0:
         raise ValueError(f"class indices must be >= 0, got {classes.min()}")
     return table[classes % len(table)]
+
+
+def dot_radius(frame_height: int) -> float:
+    """The cloud dot radius (whole pixels, at least 1) for a video frame of this height, so the
+    dots look alike at every video size: 1 px at 256 rows, 2 px at 480."""
+    return float(max(1, round(frame_height / CLOUD_DOT_ROWS)))
 
 
 def nice_scale(max_flow: float, extent: float, fraction: float = 0.15) -> float:
@@ -260,3 +271,29 @@ def overlay_prediction(rgb, camera: Camera, prediction: dict, scale: float, radi
     rot = np.asarray(prediction["rotation"], np.float64)
     moved = tool @ rot.T + np.asarray(prediction["translation"], np.float64)
     return overlay_flow(frame, camera, tool, moved - tool, scale, FLOW_COLORS["svd"])
+
+
+def _caption_font(size: int):
+    """Pillow's own scalable font at `size` pixels (Pillow >= 10.1 with FreeType), else its small
+    fixed bitmap font: no font file is needed either way."""
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:
+        return ImageFont.load_default()
+
+
+def overlay_caption(rgb, text: str) -> np.ndarray:
+    """The frame with `text` (one line) in white on a translucent dark band across its top.
+    The band is CAPTION_HEIGHT of the frame's height (at least 10 pixels); text that runs past
+    the right edge is cut there."""
+    frame = _canvas(rgb)
+    if not isinstance(text, str) or "\n" in text:
+        raise ValueError(f"a caption is one line of text, got {text!r}")
+    h, w = frame.shape[:2]
+    band = min(h, max(10, int(round(CAPTION_HEIGHT * h))))
+    out = frame.copy()
+    out[:band] = np.round(out[:band] * (1.0 - CAPTION_BAND_ALPHA)).astype(np.uint8)
+    image = Image.fromarray(out)
+    font = _caption_font(max(8, int(0.62 * band)))
+    ImageDraw.Draw(image).text((max(2, band // 3), band / 2), text, fill=(255, 255, 255), font=font, anchor="lm")
+    return np.array(image, np.uint8)

@@ -1,6 +1,6 @@
 """Command line of PourWater: run the demonstrator (`--demo`) or write a dataset (`--generate N`).
 
-    python -m tasks.pour --demo [--dof 3|6] [--seed S] [--episodes N] [--out DIR] [--overlay] [--json]
+    python -m tasks.pour --demo [--dof 3|6] [--seed S] [--episodes N] [--out DIR] [--overlay] [--still] [--json]
     python -m tasks.pour --generate N --dof 3 --out DIR [--seed S]
 
 The options, videos and JSON summary are those every task shares (`tasks.cli`); PourWater's

@@ -9,7 +9,7 @@ import pytest
 @pytest.mark.slow
 @pytest.mark.parametrize("suite,keys", [
     ("sim", ["particle_substeps_per_s", "seconds_per_env_step", "profile_5k"]),
-    ("render", ["render_ms_128"]),
+    ("render", ["render_ms_128", "fluid_frame_ms_640x480"]),
     ("tasks", ["scoopball_4d_episode_s", "scoopball_6d_episode_s", "pourwater_3d_episode_s"]),
     ("tfn", ["train_step_s_2000", "infer_ms_2000", "serve_roundtrip_ms_2000", "serve_overhead_ms_2000",
              "serve_transport_ms_2000"]),

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from fluidsim.camera import Camera
-from tasks.overlay import (CLASS_COLORS, FLOW_COLORS, class_colors, nice_scale, overlay_cloud, overlay_flow,
-                           overlay_prediction, overlay_step)
+from tasks.overlay import (CAPTION_BAND_ALPHA, CAPTION_HEIGHT, CLASS_COLORS, FLOW_COLORS, class_colors, nice_scale,
+                           dot_radius, overlay_caption, overlay_cloud, overlay_flow, overlay_prediction, overlay_step)
 
 # looks along -z at the origin from 1 m: world x -> image right, world y -> image up
 CAM = Camera((0.0, 0.0, 1.0), (0.0, 0.0, 0.0), fov_y_deg=60.0, width=64, height=48)
@@ -234,3 +234,26 @@ def test_class_colors_repeat_beyond_the_table():
 ])
 def test_nice_scale_is_a_round_number_below_the_fraction(max_flow, extent, scale):
     assert nice_scale(max_flow, extent) == scale
+
+
+# --- captions ------------------------------------------------------------------------------------
+def test_caption_darkens_a_band_at_the_top_and_writes_white_text_in_it():
+    img = overlay_caption(frame(360, 480), "step 3/100  success no")
+    band = max(10, round(360 * CAPTION_HEIGHT))
+    top = img[:band].astype(int)
+    dark = round(GREY * (1 - CAPTION_BAND_ALPHA))
+    assert np.all(top >= dark) and np.mean(top == dark) > 0.8     # the band, text drawn over it
+    assert (top.min(-1) > 230).sum() > 50                          # white text
+    assert np.all(img[band:] == GREY)                              # the rest untouched
+
+
+def test_caption_leaves_the_input_frame_untouched_and_is_one_line():
+    src = frame()
+    overlay_caption(src, "step 1")
+    assert np.all(src == GREY)
+    with pytest.raises(ValueError, match="one line of text"):
+        overlay_caption(frame(), "two\nlines")
+
+
+def test_dot_radius_grows_with_the_video_size():
+    assert [dot_radius(h) for h in (8, 256, 480, 960)] == [1.0, 1.0, 2.0, 4.0]

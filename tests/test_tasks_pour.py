@@ -285,7 +285,7 @@ def test_camera_water_images_and_render_options():
     # Camera water: every water point is a back-projected fluid pixel, so at most one per pixel.
     assert np.count_nonzero(obs["classes"] == 2) <= np.count_nonzero(obs["seg"] == 2)
     frame = env.render()
-    assert frame.dtype == np.uint8 and frame.shape == (256, 256, 3)
+    assert frame.dtype == np.uint8 and frame.shape == (480, 640, 3)
     with pytest.raises(ValueError, match="unknown config key 'PourWater-3D.observation.watr'.*water"):
         tasks.make("PourWater-3D", **{"observation.watr": "camera"})
 

@@ -5,9 +5,12 @@
 PATH is a checkpoint file or a run directory (its best.pt). Episodes use seeds S .. S + N - 1
 (default: the run's held-out evaluation seeds). `--video` writes one MP4 per episode to videos/
 next to the checkpoint (tasks.video.write_video: a GIF where ffmpeg cannot write the MP4), each
-frame overlaid with the cloud the policy saw, its predicted flow and the flow of the SVD's
-transform (tasks.overlay); it needs an env that renders `rgb_array` frames. With `--json` the
-last line is a JSON object with `success_rate`, `episodes` (and `videos`, the files written).
+frame drawn as the demonstrator's videos are (the task's video camera and style: for the tasks,
+liquid water in glass containers), overlaid with the cloud the policy saw, its predicted flow and
+the flow of the SVD's transform (tasks.overlay), and captioned with the step, the task's
+measures and success (tasks.video.CaptionRecorder); it needs an env that renders `rgb_array`
+frames. With `--json` the last line is a JSON object with `success_rate`, `episodes` (and
+`videos`, the files written).
 """
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ import json
 import os
 import sys
 
-from tasks.video import write_video
+from tasks.video import CaptionRecorder, write_video
 
 from .checkpoint import load_policy, load_raw
 from .config import config_from_dict
@@ -36,6 +39,8 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
     cfg = config_from_dict(payload["config"])
     extra = {"render_mode": "rgb_array"} if video else {}
     env = make_env(cfg.eval.env_factory, payload["task"], cfg.data.task_overrides, **extra)
+    if video:
+        env = CaptionRecorder(env)
     info = env.unwrapped.spec_info
     expect = TaskSpec(payload["task"], list(spec_field(info, "class_names")),
                       [int(d) for d in spec_field(info, "action_dims")])
@@ -56,7 +61,7 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
                 raise ValueError("the env returned no frames from render(); --video needs an env that renders "
                                  "render_mode='rgb_array' frames")
             path = os.path.join(os.path.dirname(payload["path"]), "videos", f"episode_{s}.mp4")
-            videos.append(write_video(path, frames, fps))
+            videos.append(write_video(path, frames, fps, captions=env.captions))
     env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
             "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
@@ -68,14 +73,15 @@ def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
     """act(obs, info) that also draws, on the frame of the state it acts from (the last one
     appended by run_episodes), the cloud the policy saw, its predicted flow and the SVD's flow.
     scale: arrow length drawn per metre of flow, fixed for the whole video."""
-    from tasks.overlay import overlay_prediction   # only with --video: it loads PIL and the simulator
+    from tasks.overlay import dot_radius, overlay_prediction   # only with --video: PIL and the simulator
 
     camera = getattr(getattr(env.unwrapped, "observer", None), "video_camera", None)
 
     def act(obs, info):
         prediction = policy.predict_flow(obs)
         if camera is not None and frames and frames[-1] is not None:
-            frames[-1] = overlay_prediction(frames[-1], camera, prediction, scale=scale)
+            frames[-1] = overlay_prediction(frames[-1], camera, prediction, scale=scale,
+                                            radius=dot_radius(frames[-1].shape[0]))
         return prediction["action"]
 
     return act

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 import yaml
 
+from tasks.dataset import VIDEO_ONLY_OBSERVATION_KEYS
+
 from . import checkpoint
 from .config import Config, config_from_dict, config_to_dict, load_config
 from .data import FlowDataset, collate, to_device
@@ -55,7 +57,6 @@ def ensure_dataset(cfg: Config):
     return demos
 
 
-VIDEO_ONLY_OBSERVATION_KEYS = ("video_camera", "video_size")   # what the policy never sees
 
 
 def _check_same_observation(env_config, demos, path: str) -> None:

@@ -5,6 +5,11 @@ camera (position (1.2, 1.5, 0.1), yaw 0.45 pi, pitch -65 deg, 45 deg vertical FO
 `Renderer.render(camera, rgb=False)` plus `build_cloud` (cups and water from pixels, 2000
 points; variants: image only, with RGB, ground-truth water, ground-truth water + FPS). Times are medians over repetitions after a warm-up (kernels compiled), in ms.
 Target (issue 3): render_ms_128 <= 10 with 5k particles.
+
+`fluid_frame_ms_640x480`: one liquid-style video frame (`Renderer.video_frame`, fluidsim.liquid)
+at 640x480 through PourWater's video camera, of a cup holding ~4000 particles (a 14 x 14 x 20
+block, ScoopBall's count) beside an empty target cup, with a falling column of water between
+them. Target (issue 20): <= 40 ms.
 """
 from __future__ import annotations
 
@@ -31,6 +36,27 @@ def _scene():
     world.add_tool(BoxContainer(0.20, 0.20, 0.40, 0.02), make_pose(position=(0.05, 0.0, 0.0)))
     world.add_fluid_block((0.35, 0.02, -0.15), (0.65, 0.40, 0.15))
     return world
+
+
+def _liquid_scene():
+    """The liquid frame's world and PourWater's video camera (640x480)."""
+    import tasks
+    from fluidsim.config import SimConfig
+    from fluidsim.shapes import BoxContainer
+    from fluidsim.transforms import make_pose
+    from fluidsim.world import World
+    from tasks.observation import make_video_camera
+
+    world = World(SimConfig(max_particles=5000, domain_lo=(-0.6, 0.0, -0.6), domain_hi=(1.4, 1.6, 0.6)))
+    s = world.cfg.spacing
+    world.add_tool(BoxContainer(0.28, 0.28, 0.50, 0.02), make_pose(position=(0.0, 0.0, 0.0)))
+    world.add_tool(BoxContainer(0.24, 0.24, 0.56, 0.03), make_pose(position=(0.45, 0.0, 0.0)))
+    lo = np.array([-7.0 * s, 0.02, -7.0 * s])
+    world.add_fluid_block(lo, lo + s * np.array([14, 20, 14]))                       # 14 x 14 x 20
+    lo = np.array([0.45 - 1.5 * s, 0.6, -1.5 * s])
+    world.add_fluid_block(lo, lo + s * np.array([3, 10, 3]))                         # the stream
+    camera, _ = make_video_camera(tasks.task_config("PourWater-3D")["observation"])
+    return world, camera.resized(640, 480)
 
 
 def _time(fn, reps: int) -> float:
@@ -80,8 +106,14 @@ def run(args) -> dict:
             fn()
     for key, fn in timed:
         out[key] = round(_time(fn, reps), 3)
+    liquid_world, video = _liquid_scene()
+    liquid = renderer_for(liquid_world, video.width, video.height)
+    out["fluid_frame_particles"] = int(liquid_world.num_particles)
+    out["fluid_frame_ms_640x480"] = round(_time(lambda: liquid.video_frame(video, "liquid"), reps), 3)
     for key in sorted(out):
         print(f"{key:32s} {out[key]}")
     ok = out["render_ms_128"] <= 10.0
     print(f"target render_ms_128 <= 10 ms: {'met' if ok else 'NOT met'}")
+    ok = out["fluid_frame_ms_640x480"] <= 40.0
+    print(f"target fluid_frame_ms_640x480 <= 40 ms: {'met' if ok else 'NOT met'}")
     return out

@@ -47,18 +47,18 @@ observation:
     fov_y_deg: 45.0
     width: 128
     height: 128
-  video_camera:                    # videos: a front view that keeps a lifted 0.56 m cup in frame
-    position: [0.35, 1.05, 2.3]
-    look_at: [0.35, 0.5, 0.0]
+  video_camera:                    # videos: a front view of both cups, the stream and the spill
+    position: [0.3, 1.1, 2.05]
+    look_at: [0.3, 0.58, 0.0]
     fov_y_deg: 45.0
-    width: 256
-    height: 256
+    width: 640                     # pixels of the frames env.render() returns (even numbers)
+    height: 480
+    style: liquid                  # "liquid": smooth water, glass cups; "solid": the observation look
   max_points: 2000
   water: particles                 # "particles" (ground truth, the paper) or "camera" (depth pixels)
   tool_mode: observed              # "observed" (camera), "keypoints" or "full" (see fluidsim.pointcloud)
   allow_empty_tool: true           # a frame where the camera misses the cup: info["tool_visible"] False
   images: false                    # add rgb/depth/seg to the observation
-  video_size: 256                  # pixels of the frames env.render() returns
 
 demonstrator:
   max_speed: 0.008                 # m per inner step while carrying water (0.8 m/s)

@@ -61,19 +61,19 @@ observation:
     fov_y_deg: 45.0
     width: 128
     height: 128
-  video_camera:                    # videos: an oblique front view that shows the water and the ball
-    position: [0.0, 1.0, 0.52]
-    look_at: [0.0, 0.3, 0.0]
+  video_camera:                    # videos: an oblique front view of the water, the ball and the ladle
+    position: [0.0, 1.0, 0.66]
+    look_at: [0.0, 0.37, 0.0]
     fov_y_deg: 45.0
-    width: 256
-    height: 256
+    width: 640                     # pixels of the frames env.render() returns (even numbers)
+    height: 480
+    style: liquid                  # "liquid": smooth water, glass box and ladle; "solid": the observation look
   max_points: 2000
   water: camera                    # the water is not a class of the cloud
   water_occludes: false            # the water hides nothing from the cloud's camera (the paper)
   tool_mode: observed              # "observed" (camera), "keypoints" or "full" (unoccluded model)
   allow_empty_tool: true
   images: false
-  video_size: 256
 
 demonstrator:
   depth: 0.05                      # bowl rim this far below the rest water surface while scooping (m)
