@@ -141,12 +141,8 @@ class LiquidRenderer:
     def render(self, camera: Camera) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the world as `camera` sees it now, in the liquid style."""
         base = self.base
-        if not isinstance(camera, Camera):
-            raise TypeError(f"LiquidRenderer.render expects a fluidsim.camera.Camera, got {type(camera).__name__}")
+        base.check_camera(camera, "LiquidRenderer.render")
         w, h = camera.width, camera.height
-        if w > base.max_width or h > base.max_height:
-            raise ValueError(f"camera is {w}x{h} pixels, more than this renderer's capacity "
-                             f"{base.max_width}x{base.max_height}; build the Renderer with larger max_width/max_height")
         base._upload_bounds()
         look = self.look
         view = np.zeros(16, np.float32)                          # R_cw row-major, eye, f, cx, cy

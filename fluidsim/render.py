@@ -125,15 +125,19 @@ class Renderer:
         self.fluid_key.from_numpy(np.full(shape, _EMPTY_KEY, np.int64))  # `compose` resets what a frame used
 
     # --- host side ------------------------------------------------------------------------------
+    def check_camera(self, camera, caller: str) -> None:
+        """Refuse what is not a Camera, or a camera larger than this renderer's image buffers."""
+        if not isinstance(camera, Camera):
+            raise TypeError(f"{caller} expects a fluidsim.camera.Camera, got {type(camera).__name__}")
+        if camera.width > self.max_width or camera.height > self.max_height:
+            raise ValueError(f"camera is {camera.width}x{camera.height} pixels, more than this renderer's capacity "
+                             f"{self.max_width}x{self.max_height}; build the Renderer with larger max_width/max_height")
+
     def render(self, camera: Camera, rgb: bool = True, fluid: bool = True) -> Frame:
         """Render the world as `camera` sees it now. rgb=False skips the colour image; fluid=False
         leaves the particles out (solids are seen through the water)."""
-        if not isinstance(camera, Camera):
-            raise TypeError(f"Renderer.render expects a fluidsim.camera.Camera, got {type(camera).__name__}")
+        self.check_camera(camera, "Renderer.render")
         w, h = camera.width, camera.height
-        if w > self.max_width or h > self.max_height:
-            raise ValueError(f"camera is {w}x{h} pixels, more than this renderer's capacity "
-                             f"{self.max_width}x{self.max_height}; build the Renderer with larger max_width/max_height")
         self._upload_bounds()
         world = self.world
         rot = camera.rotation_world_to_camera.astype(np.float32)
