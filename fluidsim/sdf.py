@@ -84,6 +84,14 @@ def box_sdf_grad(q, half):
     return dist, g
 
 
+@ti.func
+def cell_corner(c, f):
+    """Corner c (0..7, bits x y z) of a grid cell and its trilinear weights at fractions f."""
+    dx, dy, dz = (c >> 2) & 1, (c >> 1) & 1, c & 1
+    return (dx, dy, dz, dx * f[0] + (1 - dx) * (1.0 - f[0]), dy * f[1] + (1 - dy) * (1.0 - f[1]),
+            dz * f[2] + (1 - dz) * (1.0 - f[2]))
+
+
 @ti.data_oriented
 class ShapeTable:
     """Fixed-capacity table of kinematic SDF tools (capacity `max_tools`, voxels `mesh_voxels`)."""
@@ -239,11 +247,19 @@ class ShapeTable:
 
     @ti.func
     def local_sdf(self, k, q):
-        d, _ = self.local_sdf_grad(k, q)
+        """Signed distance of local point q to tool k (m); for meshes without the gradient, which
+        sphere tracing (the renderers) does not need."""
+        d = BIG
+        if self.kind[k] == KIND_MESH:
+            d = self.mesh_sdf(k, q)
+        else:
+            d, _ = self.local_sdf_grad(k, q)
         return d
 
     @ti.func
-    def mesh_sdf_grad(self, k, q):
+    def mesh_cell(self, k, q):
+        """The grid cell of local point q in mesh tool k: its first voxel's index, the fractions
+        within it, the grid coordinate before and after clamping to the grid, and the strides."""
         origin = vec3(self.prm[k][0], self.prm[k][1], self.prm[k][2])
         voxel = self.prm[k][3]
         dims = self.mesh_dims[k]
@@ -252,16 +268,28 @@ class ShapeTable:
         gc = ti.max(ti.min(g, hi), 0.0)
         i0 = ti.cast(ti.floor(gc), ti.i32)
         f = gc - ti.cast(i0, ti.f32)
-        base = self.mesh_offset[k]
         sy, sx = dims[2], dims[1] * dims[2]
+        first = self.mesh_offset[k] + i0[0] * sx + i0[1] * sy + i0[2]
+        return first, f, g, gc, voxel, sx, sy
+
+    @ti.func
+    def mesh_sdf(self, k, q):
+        """The trilinear lookup of mesh tool k at local point q (m), as mesh_sdf_grad's distance."""
+        first, f, g, gc, voxel, sx, sy = self.mesh_cell(k, q)
+        val = 0.0
+        for c in range(8):
+            dx, dy, dz, wx, wy, wz = cell_corner(c, f)
+            val += wx * wy * wz * self.voxels[first + dx * sx + dy * sy + dz]
+        return val + length((g - gc) * voxel)
+
+    @ti.func
+    def mesh_sdf_grad(self, k, q):
+        first, f, g, gc, voxel, sx, sy = self.mesh_cell(k, q)
         val = 0.0
         grad = vec3(0.0, 0.0, 0.0)
         for c in range(8):  # the cell's corners (runtime loop: compact code in every caller)
-            dx, dy, dz = (c >> 2) & 1, (c >> 1) & 1, c & 1
-            wx = dx * f[0] + (1 - dx) * (1.0 - f[0])
-            wy = dy * f[1] + (1 - dy) * (1.0 - f[1])
-            wz = dz * f[2] + (1 - dz) * (1.0 - f[2])
-            v = self.voxels[base + (i0[0] + dx) * sx + (i0[1] + dy) * sy + (i0[2] + dz)]
+            dx, dy, dz, wx, wy, wz = cell_corner(c, f)
+            v = self.voxels[first + dx * sx + dy * sy + dz]
             val += wx * wy * wz * v
             grad += v * vec3((2 * dx - 1) * wy * wz, (2 * dy - 1) * wx * wz, (2 * dz - 1) * wx * wy)
         outside = (g - gc) * voxel
