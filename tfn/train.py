@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import yaml
 
-from tasks.dataset import VIDEO_ONLY_OBSERVATION_KEYS
+from tasks.dataset import VIDEO_ONLY_OBSERVATION_KEYS, differing_keys
 
 from . import checkpoint
 from .config import Config, config_from_dict, config_to_dict, load_config
@@ -85,12 +85,6 @@ def write_atomic(path: str, data: bytes) -> None:
 
 def write_json(path: str, obj, **dump_options) -> None:
     write_atomic(path, json.dumps(obj, **dump_options).encode())
-
-
-def differing_keys(a, b) -> list[str]:
-    from tasks.dataset import differing_keys as dotted
-
-    return dotted(a, b)
 
 
 def read_json(path: str):
@@ -234,9 +228,10 @@ class Workspace:
                    if k not in payload]
         if missing:
             raise ValueError(f"{path}: not a resumable checkpoint (it lacks {missing}); use another run_dir")
-        if with_defaults(payload["config"]) != self.config_dict:
+        made = with_defaults(payload["config"])
+        if made != self.config_dict:
             raise ValueError(f"{path}: this checkpoint was made by a run with another config (differs in "
-                             f"{differing_keys(payload['config'], self.config_dict)}); use another run_dir")
+                             f"{differing_keys(made, self.config_dict)}); use another run_dir")
         checkpoint.load_weights(self.policy, payload)
         try:
             self.optimizer.load_state_dict(payload["optimizer"])
