@@ -33,7 +33,8 @@ the grid box (1-Lipschitz) is added to the clamped lookup."""
 @ti.data_oriented
 class Boundary:
     """The solids as the fluid's particles see them. `k` is the solver's dict of runtime constants
-    (0-d f32 fields: h, spacing, poly6, boundary_scale, clearance, friction, restitution), shared
+    (0-d f32 fields: h, spacing, poly6, boundary_scale, clearance, restitution, and friction: the
+    fraction of the tangential relative motion removed per substep, from SimConfig.friction_rate), shared
     with it; n_max is the particle capacity (the fields' size, never compiled into a kernel)."""
 
     def __init__(self, n_max: int, shapes: ShapeTable, ball: FloatingBall, k: dict, domain_lo, domain_hi) -> None:

@@ -44,6 +44,11 @@ class SimConfig:
     """Density-constraint iterations per substep."""
     gravity: tuple[float, float, float] = (0.0, -9.8, 0.0)
     """Gravity (m/s^2), world frame."""
+    overrelaxation: float = 1.2
+    """Jacobi over-relaxation factor of each iteration's position correction, in (0, 2) (1: plain
+    PBF). With 4 iterations plain PBF leaves water at rest 0.74% denser than rho0 (compressed by
+    its weight); 1.2 leaves 0.40% at no cost, as 8 plain iterations would (1.3: 0.35%, more
+    jitter; 1.6 is unstable). docs/validation/README.md has the study."""
     relaxation: float = 0.01
     """Constraint-force-mixing epsilon as a fraction of the rest-lattice sum |grad C|^2 (no unit)."""
     scorr_k: float = 0.001
@@ -64,8 +69,13 @@ class SimConfig:
     """Clamp the density constraint to C >= 0 (only push apart): no clumping at free surfaces."""
     collision_distance_factor: float = 0.5
     """Particles are kept this many spacings away from solid surfaces."""
-    friction: float = 0.2
-    """Fraction of the tangential velocity relative to a tool removed at contact (0..1)."""
+    friction_rate: float = 0.0
+    """Rate (1/s) at which a particle's tangential velocity relative to a tool decays while it is
+    within the contact band: each substep keeps exp(-friction_rate x substep dt) of it, so a
+    contact's friction per second is the same at any substep count. 0 (free slip), like the world
+    box's walls: water's viscous boundary layer (about sqrt(nu t), 1 mm after a second) is far
+    thinner than a particle, so the particles beside a wall slide. A dam break in a tool tank runs
+    10% behind the frictionless one at T ~ 3 already at 2/s (docs/validation/README.md)."""
     restitution: float = 0.0
     """Fraction of the normal velocity kept when a particle hits a solid (0..1)."""
     water_density: float = 1000.0
@@ -115,14 +125,14 @@ class SimConfig:
         if self.scorr_n > 15:
             raise ValueError(f"SimConfig.scorr_n must be at most 15, got {self.scorr_n}")
         for name in ("relaxation", "scorr_k", "xsph_viscosity", "vorticity_epsilon", "cohesion",
-                     "collision_distance_factor"):
+                     "collision_distance_factor", "friction_rate"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"SimConfig.{name} must be a non-negative finite number, got {value!r}")
-        for name in ("friction", "restitution"):
-            value = getattr(self, name)
-            if not (0.0 <= value <= 1.0):
-                raise ValueError(f"SimConfig.{name} must lie in [0, 1], got {value!r}")
+        if not (isinstance(self.overrelaxation, (int, float)) and 0.0 < self.overrelaxation < 2.0):
+            raise ValueError(f"SimConfig.overrelaxation must lie in (0, 2), got {self.overrelaxation!r}")
+        if not (0.0 <= self.restitution <= 1.0):
+            raise ValueError(f"SimConfig.restitution must lie in [0, 1], got {self.restitution!r}")
         if self.arch not in ("cpu", "cuda", "gpu", "vulkan", "metal"):
             raise ValueError(f"SimConfig.arch must be one of cpu, cuda, gpu, vulkan, metal; got {self.arch!r}")
         lo, hi = np.asarray(self.domain_lo, float), np.asarray(self.domain_hi, float)
@@ -143,6 +153,16 @@ class SimConfig:
     def replace(self, **changes) -> "SimConfig":
         """A copy with some fields changed (the same checks as from_dict and the constructor)."""
         return build(type(self), {**{f.name: getattr(self, f.name) for f in fields(self)}, **changes}, "SimConfig.")
+
+    EXECUTION_ONLY = ("arch", "serial_max_particles")
+    """Fields that choose where and how the kernels run, not what they compute."""
+
+    def physics_dict(self) -> dict:
+        """Every field but EXECUTION_ONLY, tuples as lists (JSON): what a dataset records of the
+        simulator it was made with, so that one made with other physics (another default, too) is
+        told apart."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+                for f in fields(self) if f.name not in self.EXECUTION_ONLY}
 
     # --- derived quantities -------------------------------------------------------------------
     @property

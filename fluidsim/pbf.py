@@ -105,7 +105,7 @@ class PBFSolver:
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
-                 "boundary_scale")
+                 "boundary_scale", "overrelaxation")
     """The runtime constants in `self.k` (0-d f32 fields), in the order `_write_constants` takes."""
 
     @ti.kernel
@@ -126,10 +126,11 @@ class PBFSolver:
         h = d.kernel_radius
         values = dict(h=h, rest_density=d.rest_density, epsilon=d.epsilon, scorr_k=d.scorr_strength,
                       scorr_w_dq=d.scorr_w_dq, clearance=cfg.collision_distance,
-                      friction=cfg.friction, restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
+                      friction=1.0 - math.exp(-cfg.friction_rate * cfg.substep_dt), restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
-                      spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale)
+                      spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale,
+                      overrelaxation=cfg.overrelaxation)
         assert set(values) == set(self.CONSTANTS)
         self._write_constants(np.array([values[name] for name in self.CONSTANTS], np.float32), self._far)
 
@@ -200,7 +201,8 @@ class PBFSolver:
     @ti.func
     def apply_delta_p_and_collide(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32,
                                   scorr_n: ti.template(), serial: ti.template()):
-        """dp_i = 1/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14), collision
+        """dp_i = omega/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14, with the
+        over-relaxation omega = SimConfig.overrelaxation), collision
         response (`Boundary.project`), x*_i += dp_i from pred row `src` into row 1 - src. In the
         `last` iteration also `update_velocity_and_position` (it needs the particle's own position
         only, so it shares this loop instead of a parallel pass of its own: one thread-pool dispatch
@@ -221,11 +223,13 @@ class PBFSolver:
                 w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
                 # s_corr = -k (W / W(dq))^n
                 dp += (lam_i + self.lam[j] - sk * static_power(w * inv_w_dq, scorr_n)) * g
-            # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction.
+            # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction,
+            # over-relaxed as the particle's own step is.
             dp += lam_i * self.boundary_grad[i]
+            scale = self.k["overrelaxation"][None] / rho0
             if self.ball.active[None]:
-                self.ball.push[i] += lam_i * self.boundary_grad_ball[i] / rho0
-            step = dp / rho0
+                self.ball.push[i] += (lam_i * scale) * self.boundary_grad_ball[i]
+            step = dp * scale
             p = self.boundary.project(i, pi + step, False, length(step))
             self.pred[1 - src, i] = p
             if last:

@@ -44,7 +44,6 @@ class ToolEnv(gym.Env):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.config = config
         self.render_mode = render_mode
         self.task_name = config["task"]
         self.action_dims = [int(d) for d in config["action_dims"]]
@@ -60,6 +59,9 @@ class ToolEnv(gym.Env):
         self.pivot_lo = np.asarray(config["pivot_bounds"]["lo"], float)
         self.pivot_hi = np.asarray(config["pivot_bounds"]["hi"], float)
         self.world = World(SimConfig.from_dict(dict(config["sim"]), where=f"{config['task']}.sim."))
+        # the config as run: the simulator's every physical setting, defaults included (datasets
+        # record it, so that data made under other physics is refused by name)
+        self.config = {**config, "sim": self.world.cfg.physics_dict()}
         self.tool = 0                 # world index of the controlled tool; the task sets it
         self.steps = 0
         self._last_info: dict = {}

@@ -29,7 +29,7 @@ def test_derived_constants_follow_the_spacing():
 
 
 @pytest.mark.parametrize("bad", [{"spacing": 0.0}, {"spacing": -1.0}, {"iterations": 0},
-                                 {"dt": float("nan")}, {"friction": 1.5}, {"arch": "tpu"},
+                                 {"dt": float("nan")}, {"friction_rate": -1.0}, {"arch": "tpu"},
                                  {"scorr_n": 16}])
 def test_config_rejects_bad_values_by_name(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):

@@ -87,8 +87,11 @@ def test_no_leak_when_shaken_at_action_bounds(world):
     A particle counts as crossed when it is outside the cup's inner column (local |x|, |z| >
     inner/2 + 0.1 spacing, or below the inner floor by 0.1 spacing; the projection keeps particles
     0.5 spacing inside) without having gone over the rim first: 1 m/s reversals slosh water up to
-    v^2/2g ~ 0.2 m, and water thrown over the rim is spilled, not leaked."""
-    world.clear()
+    v^2/2g ~ 0.2 m, and water thrown over the rim is spilled, not leaked. At PourWater's friction
+    against its cups (its task config's sim.friction_rate)."""
+    from tasks import task_config
+
+    world = World(world.cfg.replace(friction_rate=task_config("PourWater-3D")["sim"]["friction_rate"]))
     s = world.cfg.spacing
     cup = BoxContainer(0.14, 0.14, 0.40, 0.025)
     i = world.add_tool(cup, make_pose(position=(0.4, 0.05, 0.0)))
@@ -185,8 +188,9 @@ def test_serial_substeps_match_parallel_ones(world):
     """Small scenes run a substep's loops on one thread (SimConfig.serial_max_particles). LLVM
     compiles the serial and the parallel loop forms separately (with fast math), so the two agree
     to float rounding, not bit for bit: after one inner step of the scripted scene (175
-    particles, a ball) positions within 1e-8 m (float32 spacing at 0.1 m is 7e-9 m) and velocities
-    within 1e-6 m/s; each form is itself deterministic."""
+    particles, a ball) positions within 3e-8 m (two float32 spacings at 0.14 m, the scene's
+    largest height) and velocities within 6e-6 m/s (that difference over a 0.005 s substep); each
+    form is itself deterministic."""
     cfg = world.cfg
     runs = {}
     try:
@@ -199,8 +203,8 @@ def test_serial_substeps_match_parallel_ones(world):
     for name, (first, again) in runs.items():
         assert all(np.array_equal(u, v) for u, v in zip(first, again)), name
     (pos_s, vel_s, ball_s), (pos_p, vel_p, ball_p) = runs["serial"][0], runs["parallel"][0]
-    assert np.abs(pos_s - pos_p).max() <= 1e-8
-    assert np.abs(vel_s - vel_p).max() <= 1e-6
+    assert np.abs(pos_s - pos_p).max() <= 3e-8
+    assert np.abs(vel_s - vel_p).max() <= 6e-6
     assert np.abs(ball_s - ball_p).max() <= 1e-8
 
 
@@ -382,3 +386,26 @@ def test_scorr_power_unrolled_at_compile_time(world, n):
     out = np.zeros_like(base)
     power(base, out, n)
     np.testing.assert_allclose(out, base.astype(np.float64) ** n, rtol=1e-6 * n, atol=1e-30)
+
+
+@pytest.mark.parametrize("substeps", [2, 4])
+def test_tool_friction_is_a_rate_per_second(substeps):
+    """SimConfig.friction_rate is per unit time: a lone particle sliding at 0.1 m/s along a flat
+    tool (a slab 0.02 m thick, raised off the floor so that only the tool touches it) slows as
+    exp(-rate t) at any substep count (to 1%: a lone particle feels no density constraint, so the
+    contact's friction is all that acts along the slab). With the default rate, 0 (free slip), it
+    keeps its speed to 1e-4 m/s."""
+    from fluidsim import Box, SimConfig
+
+    for rate in (10.0, SimConfig().friction_rate):
+        w = World(SimConfig(substeps=substeps, friction_rate=rate, max_particles=64))
+        w.add_tool(Box((0.3, 0.01, 0.3)), make_pose(position=(0.0, 0.2, 0.0)))
+        y = 0.21 + w.cfg.collision_distance
+        w.add_particles([[-0.1, y, 0.0]], [[0.1, 0.0, 0.0]])
+        steps = 20
+        for _ in range(steps):
+            w.step()
+        v = w.particle_velocities()[0]
+        expected = 0.1 * math.exp(-rate * steps * w.cfg.dt)
+        assert abs(v[0] - expected) < (1e-2 * expected if rate else 1e-4), (substeps, rate, v)
+        assert abs(v[1]) < 1e-3 and abs(v[2]) < 1e-6, v   # resting on the slab, not bouncing

@@ -307,7 +307,30 @@ def test_dataset_recorded_with_other_observations_is_refused():
                                                     "max_points": 2000, "video_size": 256}}}
 
     same = {"observation": {"camera": {"position": (1.2, 1.5, 0.1)}, "max_points": 2000, "video_size": 512}}
-    tfn_train._check_same_observation(same, Demos(), "data/x")      # tuples vs lists, video only
+    tfn_train._check_same_env(same, Demos(), "data/x")      # tuples vs lists, video only
     other = {"observation": {"camera": {"position": [0.35, 1.8, 2.1]}, "max_points": 2000}}
-    with pytest.raises(ValueError, match=r"data/x.*other observation settings \(camera\)"):
-        tfn_train._check_same_observation(other, Demos(), "data/x")
+    with pytest.raises(ValueError, match=r"data/x.*other observation settings \(observation.camera\)"):
+        tfn_train._check_same_env(other, Demos(), "data/x")
+
+
+def test_dataset_simulated_with_other_physics_is_refused():
+    """The env's config records every physical SimConfig setting, defaults included (not only the
+    task's overrides), so demonstrations simulated under another default are refused by name;
+    the settings that only choose where kernels run are not recorded."""
+    import tasks
+    from fluidsim import SimConfig
+
+    env = tasks.make("PourWater-3D")
+    sim = env.unwrapped.config["sim"]
+    env.close()
+    assert sim["overrelaxation"] == SimConfig().overrelaxation     # a default, recorded too
+    assert sim["max_particles"] == tasks.task_config("PourWater-3D")["sim"]["max_particles"]   # the override
+    assert "arch" not in sim and "serial_max_particles" not in sim
+
+    class Demos:
+        manifest = {"task_config": {"sim": {**sim, "friction_rate": sim["friction_rate"] + 1.0}}}
+
+    tfn_train._check_same_env({"sim": dict(sim)}, type("Same", (), {"manifest": {"task_config": {"sim": sim}}})(),
+                              "data/x")
+    with pytest.raises(ValueError, match=r"data/x.*other simulator physics \(sim.friction_rate\)"):
+        tfn_train._check_same_env({"sim": sim}, Demos(), "data/x")

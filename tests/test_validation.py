@@ -31,12 +31,12 @@ def water_at_rest():
 
 
 def test_dambreak_front_today(slab):
-    """Today's front against Martin and Moyce's square column (measured: max |error| 11.1% at
-    T = 1.19, where the simulated front leads, mean 4.7%, -4 to -6% behind at T ~ 3): held to
+    """Today's front against Martin and Moyce's square column (measured: max |error| 11.5% where
+    the simulated front leads, at T ~ 1.2, mean 5.1%, -5% behind at T ~ 3): held to
     max 15%, mean 7%, and still behind at T ~ 3. The margins (4 and 2 points) are above the
     figures' change with one more solver iteration (about 1 point, docs/validation/README.md), so
     they fail on a real regression, not on a reordering. Against Koshizuka and Oka's experiment
-    (measured 7.1%) the same 15%. No particle is lost."""
+    (measured 6.4%) the same 15%. No particle is lost."""
     mm, ko = slab["martin_moyce_1952"], slab["koshizuka_oka_1996"]
     assert slab["particles_kept"]
     assert mm["max_rel_err"] < 0.15, mm["rel_err"]
@@ -47,7 +47,7 @@ def test_dambreak_front_today(slab):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 19 goal not met: the front's max error against Martin & Moyce is "
-                                       "11.1% (leads by 9-11% at T = 0.84-1.43, lags 4-6% at T = 2.8-3.1)")
+                                       "11.5% (leads by 9-12% at T = 0.84-1.43, lags ~5% at T = 2.8-3.1)")
 def test_dambreak_front_within_5_percent_of_martin_moyce(slab):
     """Issue 19's goal: the front within 5% of Martin and Moyce at every measured T in [0.4, 3.3]
     at the tasks' default spacing (5% of Z ~ 3 is 0.15 a = 2.4 spacings: resolved)."""
@@ -67,10 +67,9 @@ def test_water_at_rest_today(water_at_rest):
     assert r["profile"][-1, 1] > r["profile"][0, 1]   # denser at depth: hydrostatic compression, not noise
 
 
-@pytest.mark.xfail(strict=True, reason="issue 19 goal not met: interior density 0.73% above rest (4 solver "
-                                       "iterations; 8 give 0.35%, 16 give 0.15%)")
 def test_interior_density_within_half_a_percent(water_at_rest):
-    """Issue 19's goal: mean interior density within 0.5% of rest."""
+    """Issue 19's goal: mean interior density within 0.5% of rest (measured 0.39% at 2 s with the
+    default over-relaxation 1.2; plain PBF at 4 iterations leaves 0.72%)."""
     assert water_at_rest["density_err"] <= 0.005, water_at_rest["density_mean"]
 
 
@@ -80,6 +79,16 @@ def test_water_comes_to_rest_within_2_s(water_at_rest):
     """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on."""
     r = water_at_rest
     assert r["rest_time_s"] is not None and r["rest_time_s"] <= 2.0, (r["max_speed_at_settle"], r["max_speed_end"])
+
+
+def test_a_tool_tank_slides_like_the_world_box(slab):
+    """The same dam break in a BoxContainer tool tank at the default free slip (SimConfig
+    friction_rate 0) runs like the world box's frictionless ghost walls: the front at T ~ 3 within
+    3 points of theirs (measured -6.3% against -5.1%; with the former default friction of 20% of
+    the tangential velocity per substep it lagged by -23%)."""
+    tool = dambreak.run(tank="tool")
+    assert tool["particles_kept"]
+    assert abs(tool["martin_moyce_1952"]["rel_err_T3"] - slab["martin_moyce_1952"]["rel_err_T3"]) < 0.03
 
 
 @pytest.mark.parametrize("ratio, radius", [(0.2, 0.03), (0.9, 0.045)])
@@ -145,7 +154,7 @@ def test_full_study(tmp_path, capsys):
     world box's side walls are frictionless ghost fluid: within 3 points), Archimedes within 0.05
     over every ratio and both radii, the resolution study's error no worse at the finest spacing
     than at the coarsest, the sloshing period within 20% of linear theory, and the front in a tank
-    built of a tool (with friction) behind the world box's by more than 10 points at T ~ 3."""
+    built of a tool at the tasks' friction behind the world box's by more than 10 points at T ~ 3."""
     assert cli.main(["--json", "--plots", str(tmp_path)]) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("dambreak_front_max_rel_err", "hydro_density_err", "rest_time_s", "dambreak3d_front_max_rel_err",
@@ -157,7 +166,7 @@ def test_full_study(tmp_path, capsys):
     errs = figures["resolution_front_mean_rel_err"]
     assert errs[-1] <= errs[0], errs
     assert abs(figures["slosh_period_rel_err"]) < 0.2
-    # the tank as a tool: its floor's friction (SimConfig.friction = 0.2) holds the front back far
-    # more than the frictionless world box (measured -24% against -4% at T ~ 3)
-    assert figures["dambreak_tool_front_rel_err_T3"] < figures["dambreak_front_rel_err_T3"] - 0.1
-    assert len(list(tmp_path.glob("*.png"))) == 8
+    # the tank as a tool at the tasks' friction rate (44.6/s) holds the front back far more than
+    # the free-slip world box (measured -23% against -5% at T ~ 3)
+    assert figures["dambreak_tool_tasks_front_rel_err_T3"] < figures["dambreak_front_rel_err_T3"] - 0.1
+    assert len(list(tmp_path.glob("*.png"))) == 9

@@ -59,20 +59,26 @@ def ensure_dataset(cfg: Config):
 
 
 
-def _check_same_observation(env_config, demos, path: str) -> None:
+def _check_same_env(env_config, demos, path: str) -> None:
     """A policy evaluated on other observations than it was trained on (another camera, point
-    budget, water source) fails for a reason nobody sees: refuse, naming the differing keys."""
-    made = (getattr(demos, "manifest", None) or {}).get("task_config", {}).get("observation")
-    now = (env_config or {}).get("observation") if isinstance(env_config, dict) else None
-    if made is None or now is None:
+    budget, water source), or in a simulator with other physics than its demonstrations had (a
+    changed SimConfig default too), fails for a reason nobody sees: refuse, naming the differing
+    keys."""
+    made_config = (getattr(demos, "manifest", None) or {}).get("task_config", {})
+    if not isinstance(env_config, dict):
         return
-    made, now = json.loads(json.dumps(made)), json.loads(json.dumps(now))   # tuples vs lists
-    differ = sorted(k for k in set(made) | set(now)
-                    if k not in VIDEO_ONLY_OBSERVATION_KEYS and made.get(k) != now.get(k))
-    if differ:
-        raise ValueError(f"{path}: the demonstrations were recorded with other observation settings "
-                         f"({', '.join(differ)}) than the evaluation env uses; regenerate the dataset "
-                         f"(delete the folder, or set data.path to a new one)")
+    for section, what, ignored in (("observation", "observation settings", VIDEO_ONLY_OBSERVATION_KEYS),
+                                   ("sim", "simulator physics", ())):
+        made, now = made_config.get(section), env_config.get(section)
+        if made is None or now is None:
+            continue
+        made, now = json.loads(json.dumps(made)), json.loads(json.dumps(now))   # tuples vs lists
+        differ = sorted(f"{section}.{k}" for k in set(made) | set(now)
+                        if k not in ignored and made.get(k) != now.get(k))
+        if differ:
+            raise ValueError(f"{path}: the demonstrations were recorded with other {what} "
+                             f"({', '.join(differ)}) than the evaluation env uses; regenerate the dataset "
+                             f"(delete the folder, or set data.path to a new one)")
 
 
 def write_atomic(path: str, data: bytes) -> None:
@@ -158,7 +164,7 @@ def open_eval_env(cfg: Config, spec: TaskSpec, demos):
     if names != spec.class_names or dims != spec.action_dims:
         raise ValueError(f"env {cfg.task} has classes {names} / action dims {dims}, the dataset "
                          f"{cfg.data.path} has {spec.class_names} / {spec.action_dims}")
-    _check_same_observation(getattr(env.unwrapped, "config", None), demos, cfg.data.path)
+    _check_same_env(getattr(env.unwrapped, "config", None), demos, cfg.data.path)
     return env
 
 

@@ -19,6 +19,9 @@ pivot_bounds:                # the pivot is clipped into this box (inside the si
 success_fraction: 0.75       # success: at least this fraction of the water inside the target
 
 sim:                         # fluidsim.SimConfig fields
+  friction_rate: 44.6        # 1/s, water against the tools (cups, box, ladle): the demonstrator
+                             # is tuned with it; free slip (the simulator's default, 0) pours
+                             # faster and spills ~10 points more (docs/deviations.md)
   max_particles: 5000
   domain_lo: [-0.6, 0.0, -0.6]
   domain_hi: [1.4, 1.6, 0.6]

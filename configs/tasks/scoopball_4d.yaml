@@ -21,6 +21,9 @@ success_height: 0.1          # success: the ball's centre this far above the res
 success_steps: 10            # ... and inside the box's footprint for this many consecutive env steps
 
 sim:                         # fluidsim.SimConfig fields
+  friction_rate: 44.6        # 1/s, water against the box and the ladle: the demonstrators are
+                             # tuned with it, as PourWater's (the simulator's default is free
+                             # slip, 0; docs/deviations.md)
   max_particles: 4200
   domain_lo: [-0.4, 0.0, -0.4]
   domain_hi: [0.4, 1.0, 0.4]

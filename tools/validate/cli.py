@@ -13,7 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-CASES = ("dambreak", "dambreak3d", "dambreak_tool", "resolution", "hydrostatics", "slosh", "archimedes")
+CASES = ("dambreak", "dambreak3d", "dambreak_tool", "dambreak_tool_tasks", "resolution", "hydrostatics", "slosh",
+         "archimedes")
 """The standard cases, in the order they run."""
 
 
@@ -34,8 +35,10 @@ def _case_table():
     as (function, results, file name, title or None))."""
     from . import archimedes, dambreak, tank
 
-    def dam(width, kind, prefix, png, title):
+    def dam(width, kind, prefix, png, title, friction_rate=None):
         def run(spacing, overrides):
+            if friction_rate is not None:
+                overrides = {"friction_rate": friction_rate, **overrides}
             r = dambreak.run(spacing=spacing, width=width, tank=kind, overrides=overrides)
             return [dambreak.describe(r)], dambreak.summary(r, prefix), [(dambreak.plot, [r], png, title)]
         return run
@@ -65,7 +68,10 @@ def _case_table():
     return {"dambreak": dam("slab", "world", "dambreak", "dambreak_slab.png", "dam break, slab (quasi-2D)"),
             "dambreak3d": dam("3d", "world", "dambreak3d", "dambreak_3d.png", "dam break, 3D column in a tank"),
             "dambreak_tool": dam("slab", "tool", "dambreak_tool", "dambreak_tool_tank.png",
-                                 "dam break, slab, tank as a tool (friction)"),
+                                 "dam break, slab, tank as a tool (free slip)"),
+            "dambreak_tool_tasks": dam("slab", "tool", "dambreak_tool_tasks", "dambreak_tool_tank_tasks.png",
+                                       "dam break, slab, tank as a tool (the tasks' friction)",
+                                       dambreak.task_friction_rate()),
             "resolution": resolution, "hydrostatics": hydrostatics, "slosh": slosh, "archimedes": floating}
 
 

@@ -7,7 +7,8 @@ cubic lattice at the case's spacing, at rest at t = 0. Two widths: "slab" (8 lat
 quasi-2D case of the experiments' narrow channels) and "3d" (a column a x a x a, a tank as wide).
 With tank="tool" the tank is instead a BoxContainer tool of the same inner size (walls 0.02 m) in
 the default world box, as the tasks' cups are: the tool's floor and walls apply
-SimConfig.friction, which the world box's walls do not.
+SimConfig.friction_rate (0 by default: free slip, as the world box's walls), and the case
+`dambreak_tool_tasks` runs it at the tasks' rate (`task_friction_rate`).
 
 Measures, dimensionless as the references are (`tools.validate.reference`):
 - the leading front Z = (max particle x + spacing/2) / a against T = t sqrt(2 g / a): half a
@@ -47,6 +48,14 @@ def slab_layers(cfg_factor: float) -> int:
 
 TOOL_WALL = 0.02
 """Wall thickness (m) of the tank as a tool."""
+
+
+def task_friction_rate() -> float:
+    """SimConfig.friction_rate (1/s) of the tasks' water against their tools (PourWater-3D's task
+    config; every task's is the same)."""
+    from tasks import task_config
+
+    return float(task_config("PourWater-3D")["sim"]["friction_rate"])
 
 
 def run(spacing: float | None = None, side: float = DEFAULT_SIDE, width: str = "slab", t_max: float = 3.4,
