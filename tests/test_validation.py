@@ -74,7 +74,7 @@ def test_interior_density_within_half_a_percent(water_at_rest):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 19 goal not met: particles deep in the tank still move at up to "
-                                       "0.11-0.12 m/s after 2 s of settling (never below 0.01 m/s within 4 s)")
+                                       "0.12-0.15 m/s after 2 s of settling (never below 0.01 m/s within 4 s)")
 def test_water_comes_to_rest_within_2_s(water_at_rest):
     """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on."""
     r = water_at_rest
