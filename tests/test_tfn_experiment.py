@@ -225,3 +225,22 @@ def test_overrides_reach_every_run_and_bad_ones_are_refused(tmp_path, capsys):
     err = _refusal(capsys, ["--tasks", "PourWater-3D", "--methods", "toolflownet", "--protocol", "cpu",
                             "--root", str(tmp_path), "--dry-run", "train.epoch=3"])
     assert "train.epoch" in err and "epochs" in err
+
+
+def test_an_interrupted_grid_still_writes_its_summary(tmp_path, local_ray, monkeypatch, capsys):
+    """Ctrl-C while runs are going: grid_summary.json is still written, the runs that had finished
+    keep their result, the others say `interrupted`, and the exit code is 130 (the shell's for
+    SIGINT); rerunning the command resumes them."""
+    from tfn.experiment import runner
+
+    def interrupted_grid(runs, *args, **kwargs):
+        runs[0].result = {"status": "finished", "best_success": 1.0}
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "run_grid", interrupted_grid)
+    argv = ["--tasks", "FakePlace-3D", "--methods", "tfn,dv", "--seeds", "0", "--protocol", "test",
+            "--root", str(tmp_path / "runs"), "--configs", _configs(tmp_path)]
+    assert experiment.main(argv) == 130
+    summary = json.loads((tmp_path / "runs" / "grid_summary.json").read_text())
+    assert summary["counts"] == {"finished": 1, "interrupted": 1}
+    assert "interrupted" in capsys.readouterr().err

@@ -202,6 +202,7 @@ def main(argv: list[str] | None = None, setup=None) -> int:
         import ray
 
         t0 = time.time()
+        interrupted = False
         owned = not ray.is_initialized()          # a program (or test) may have connected already
         try:
             cluster = start_ray(args.address, args.num_cpus) if owned else _cluster_info(args.address, t0)
@@ -212,7 +213,13 @@ def main(argv: list[str] | None = None, setup=None) -> int:
                     _gpus(r.cfg, cluster["num_gpus"])
             except ValueError as e:
                 parser.error(str(e))
-            about["datasets"] = run_grid(runs, cluster, args.eval_tasks, args.cpus_per_run, setup)
+            try:
+                about["datasets"] = run_grid(runs, cluster, args.eval_tasks, args.cpus_per_run, setup)
+            except KeyboardInterrupt:
+                # the runs still going are stopped with Ray; their latest.pt resumes them next time
+                interrupted = True
+                for r in runs:
+                    r.result = r.result or {"status": "interrupted"}
         finally:
             if owned and ray.is_initialized():
                 ray.shutdown()
@@ -220,6 +227,10 @@ def main(argv: list[str] | None = None, setup=None) -> int:
         os.makedirs(args.root, exist_ok=True)
         from ..train import write_json
         write_json(os.path.join(args.root, "grid_summary.json"), summary, indent=1)
+        if interrupted:
+            print(f"[tfn.experiment] interrupted: {summary['counts']}; summary {os.path.join(args.root, 'grid_summary.json')}; "
+                  "rerun the same command to resume", file=sys.stderr)
+            return 130
         failed = [r for r in runs if r.result.get("status") == "failed"]
         print(f"[tfn.experiment] {summary['counts']} in {summary['wall_s']:.1f} s; summary "
               f"{os.path.join(args.root, 'grid_summary.json')}; table: python -m tfn.table {args.root}"
