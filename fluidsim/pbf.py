@@ -126,7 +126,8 @@ class PBFSolver:
         h = d.kernel_radius
         values = dict(h=h, rest_density=d.rest_density, epsilon=d.epsilon, scorr_k=d.scorr_strength,
                       scorr_w_dq=d.scorr_w_dq, clearance=cfg.collision_distance,
-                      friction=1.0 - math.exp(-cfg.friction_rate * cfg.substep_dt), restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
+                      friction=1.0 - math.exp(-cfg.friction_rate * cfg.substep_dt),  # per substep
+                      restitution=cfg.restitution, xsph=cfg.xsph_viscosity,
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
                       spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale,
@@ -213,6 +214,7 @@ class PBFSolver:
         h, h2, c6, cs = self.kernel_constants()
         rho0 = self.k["rest_density"][None]
         sk, inv_w_dq = self.k["scorr_k"][None], 1.0 / self.k["scorr_w_dq"][None]
+        scale = self.k["overrelaxation"][None] / rho0
         ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[src, i]
@@ -226,7 +228,6 @@ class PBFSolver:
             # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction,
             # over-relaxed as the particle's own step is.
             dp += lam_i * self.boundary_grad[i]
-            scale = self.k["overrelaxation"][None] / rho0
             if self.ball.active[None]:
                 self.ball.push[i] += (lam_i * scale) * self.boundary_grad_ball[i]
             step = dp * scale

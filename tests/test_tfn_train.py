@@ -332,5 +332,11 @@ def test_dataset_simulated_with_other_physics_is_refused():
 
     tfn_train._check_same_env({"sim": dict(sim)}, type("Same", (), {"manifest": {"task_config": {"sim": sim}}})(),
                               "data/x")
-    with pytest.raises(ValueError, match=r"data/x.*other simulator physics \(sim.friction_rate\)"):
+    with pytest.raises(ValueError, match=r"data/x.*other simulator physics \(sim.friction_rate\) than"):
         tfn_train._check_same_env({"sim": sim}, Demos(), "data/x")
+
+    class OverridesOnly:   # a manifest of before: the task's sim overrides only
+        manifest = {"task_config": {"sim": {"max_particles": sim["max_particles"]}}}
+
+    with pytest.raises(ValueError, match=r"sim.overrelaxation.*records no value for \d+ of them"):
+        tfn_train._check_same_env({"sim": sim}, OverridesOnly(), "data/x")

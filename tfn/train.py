@@ -76,8 +76,11 @@ def _check_same_env(env_config, demos, path: str) -> None:
         differ = sorted(f"{section}.{k}" for k in set(made) | set(now)
                         if k not in ignored and made.get(k) != now.get(k))
         if differ:
+            unrecorded = sorted(set(now) - set(made))
+            why = (f"; it records no value for {len(unrecorded)} of them: a dataset made before datasets "
+                   "recorded every simulator setting" if unrecorded and section == "sim" else "")
             raise ValueError(f"{path}: the demonstrations were recorded with other {what} "
-                             f"({', '.join(differ)}) than the evaluation env uses; regenerate the dataset "
+                             f"({', '.join(differ)}) than the evaluation env uses{why}; regenerate the dataset "
                              f"(delete the folder, or set data.path to a new one)")
 
 

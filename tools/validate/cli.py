@@ -37,8 +37,8 @@ def _case_table():
 
     def dam(width, kind, prefix, png, title, friction_rate=None):
         def run(spacing, overrides):
-            if friction_rate is not None:
-                overrides = {"friction_rate": friction_rate, **overrides}
+            if friction_rate is not None:   # a function: read only when the case runs
+                overrides = {"friction_rate": friction_rate(), **overrides}
             r = dambreak.run(spacing=spacing, width=width, tank=kind, overrides=overrides)
             return [dambreak.describe(r)], dambreak.summary(r, prefix), [(dambreak.plot, [r], png, title)]
         return run
@@ -71,7 +71,7 @@ def _case_table():
                                  "dam break, slab, tank as a tool (free slip)"),
             "dambreak_tool_tasks": dam("slab", "tool", "dambreak_tool_tasks", "dambreak_tool_tank_tasks.png",
                                        "dam break, slab, tank as a tool (the tasks' friction)",
-                                       dambreak.task_friction_rate()),
+                                       dambreak.task_friction_rate),
             "resolution": resolution, "hydrostatics": hydrostatics, "slosh": slosh, "archimedes": floating}
 
 
