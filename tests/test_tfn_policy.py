@@ -69,15 +69,27 @@ def test_vector_methods_act_gives_a_finite_action(method):
 
 
 def test_dense_transformation_reads_its_action_at_the_pivot():
-    """The action is the network's output on a tool point inserted at the pivot: moving the pivot
-    (the cloud unchanged) changes the action, as the point it is read at moves."""
+    """The action is the network's output on a tool point inserted at the pivot. With the network
+    replaced by one whose output on each point is that point's position (x, y, z, x, y, z), moving
+    the pivot by d (the cloud unchanged) moves the action by d / target_scale in the task's dims
+    (dx, dy, rz: x, y and z). A stub, not the initial network: an untrained network barely depends
+    on where a point is (~1e-7 of its output), below bf16's resolution where precision auto picks it."""
     rng = np.random.default_rng(2)
-    torch.manual_seed(0)
     policy = build_policy(PolicyConfig(method="densetransformation", dropout=0.0, **SMALL), SPEC3)
+    seen = {}
+
+    class PositionNet(torch.nn.Module):
+        def forward(self, pos, x, counts):
+            seen["first_is_tool"] = bool((x[:, 0, 0] == 1).all())   # the inserted point is a tool point
+            return torch.cat([pos, pos], -1).float()
+
+    policy.net = PositionNet()
     obs = _obs(rng, [0.3, 0.2, 0.1])
     a = policy.act(obs)
-    b = policy.act({**obs, "pivot": np.array([0.35, 0.25, 0.1], np.float32)})
-    assert not np.allclose(a, b)
+    d = np.array([0.05, -0.03, 0.02], np.float32)
+    b = policy.act({**obs, "pivot": obs["pivot"] + d})
+    np.testing.assert_allclose((b - a) * policy.cfg.target_scale, d, atol=1e-5)
+    assert seen["first_is_tool"]
 
 
 @pytest.mark.parametrize("bad, match", [("classes", "classes must lie"), ("no_pivot", "lacks 'pivot'")])
