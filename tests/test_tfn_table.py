@@ -108,3 +108,25 @@ def test_seeds_of_different_recipes_are_not_mixed(tmp_path, capsys):
     with pytest.raises(SystemExit):
         table.main([str(tmp_path)])
     assert "different recipes (differ in ['train.epochs'])" in capsys.readouterr().err
+
+
+def _seed_run(root, seed, asked, resolved, cpu):
+    d = root / "pour3d_toolflownet_cpu" / f"seed_{seed}"
+    d.mkdir(parents=True)
+    summary = {**_summary("PourWater-3D", str(d), "toolflownet", seed, [0.5]), "precision": resolved, "cpu": cpu}
+    (d / "summary.json").write_text(json.dumps(summary))
+    (d / "config.yaml").write_text(f"run_dir: {d}\ntrain:\n  seed: {seed}\npolicy:\n  precision: {asked}\n")
+
+
+def test_seeds_are_matched_by_the_precision_they_resolved(tmp_path, capsys):
+    """`auto` resolved to fp32 on one CPU and `fp32` asked for on another make one cell, which
+    records both CPUs; `auto` resolved to bf16 beside them is another recipe, refused."""
+    _seed_run(tmp_path, 0, "auto", "fp32", "AMD EPYC")
+    _seed_run(tmp_path, 1, "fp32", "fp32", "Intel(R) Xeon(R) Processor")
+    (cell,) = table.table_cells(table.find_runs(str(tmp_path)))
+    assert cell["seeds"] == [0, 1] and cell["precision"] == "fp32"
+    assert cell["cpus"] == ["AMD EPYC", "Intel(R) Xeon(R) Processor"]
+    _seed_run(tmp_path, 2, "auto", "bf16", "Intel(R) Xeon(R) Processor")
+    with pytest.raises(SystemExit):
+        table.main([str(tmp_path)])
+    assert "differ in ['policy.precision']" in capsys.readouterr().err

@@ -5,8 +5,9 @@ or one summary file. Summaries are grouped into a cell by (task, row, protocol).
 config's method with its variant: a run directory named `<task>_<method>-<variant>_<protocol>`
 (or its `seed_<k>` subfolders) is the row `<method>-<variant>`, as the shipped configs name them;
 otherwise the summary's method. A cell's runs must come from one recipe (same config but for the
-seed; for bare summaries, the same epochs, demonstrations and evaluation seeds): mixing two is
-refused. Each cell holds the paper's statistic over its seeds (tfn.stats).
+seed, with the precision each run resolved; for bare summaries, the same epochs, demonstrations
+and evaluation seeds): mixing two is refused. Each cell holds the paper's statistic over its seeds
+(tfn.stats), its precision and the CPUs its runs trained on.
 
 Writes, in the paper's layout (rows are methods in Table 1's order, columns ScoopBall-4D,
 ScoopBall-6D, PourWater-3D, PourWater-6D and the average over the four):
@@ -14,7 +15,8 @@ ScoopBall-6D, PourWater-3D, PourWater-6D and the average over the four):
   cell shows its seeds and episodes; a cell not run is "-", and the average of a row that lacks a
   task says over how many tasks it is;
 - `<name>.json`: a list of cells with `task`, `method`, `protocol`, `seeds`, `episodes`,
-  `normalized_success`, `stderr`, `mean_over_epochs` and the rest of the statistic;
+  `normalized_success`, `stderr`, `mean_over_epochs`, `precision`, `cpus` and the rest of the
+  statistic;
 - `<name>_curves.png` (the normalized mean success curve over seeds per task, a band of one
   standard error) and `<name>_bars.png` (the cells as bars with their standard errors).
 """
@@ -90,14 +92,19 @@ def _flat(d: dict, prefix: str = "") -> dict:
 
 def _recipe(summary: dict, folder: str | None) -> dict:
     """What must be equal across the seeds of a cell: the run's config but for its seed and folder
-    (config.yaml beside the summary), else what the summary records of it."""
+    (config.yaml beside the summary), else what the summary records of it. The precision is the
+    one the run resolved (its summary's `precision`), not the one it asked for: `auto` is fp32 on
+    one CPU and bf16 on another, and `fp32` asked for on the second matches `auto` on the first."""
+    recipe = {k: summary.get(k) for k in RECIPE_KEYS}
     path = os.path.join(folder, "config.yaml") if folder else None
     if path and os.path.isfile(path):
         with open(path) as f:
             config = yaml.safe_load(f)
         if isinstance(config, dict):
-            return {k: v for k, v in _flat(config).items() if k not in NOT_RECIPE}
-    return {k: summary.get(k) for k in RECIPE_KEYS}
+            recipe = {k: v for k, v in _flat(config).items() if k not in NOT_RECIPE}
+    if summary.get("precision") is not None:
+        recipe["policy.precision"] = summary["precision"]
+    return recipe
 
 
 def find_runs(paths) -> list[dict]:
@@ -143,7 +150,9 @@ def table_cells(runs: list[dict]) -> list[dict]:
                              f"({', '.join(r['_path'] for r in members)})")
         _check_one_recipe(members, f"{task} / {method} / {protocol}")
         clean = [{k: v for k, v in r.items() if not k.startswith("_")} for r in members]
-        cells.append({"task": task, "method": method, "protocol": protocol, **protocol_statistic(clean)})
+        cells.append({"task": task, "method": method, "protocol": protocol, **protocol_statistic(clean),
+                      "precision": members[0]["_recipe"].get("policy.precision"),
+                      "cpus": sorted({str(r["cpu"]) for r in members if r.get("cpu")})})
     return cells
 
 
