@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from tfn.config import config_to_dict, load_config
+from tfn.config import EXECUTION_KEYS, config_to_dict, load_config
 from tfn.experiment import task_slug
 from tfn.policies import METHODS
 from tfn.train import differing_keys
@@ -20,7 +20,8 @@ IMAGE_ROWS = ("directvector-d", "directvector-ds", "directvector-rgb", "directve
               "directvector-rgbds")
 # what the cpu protocol may change: sizes, the device, where the data and the run go
 CPU_CUTS = {"protocol", "protocol_seeds", "run_dir", "policy.max_points", "policy.neighbors1", "policy.neighbors2",
-            "policy.precision", "data.path", "data.num_demos", "train.epochs", "train.device", "eval.every_epochs"}
+            "policy.precision", "data.path", "data.num_demos", "train.epochs", "train.device", "eval.every_epochs",
+            *EXECUTION_KEYS}   # and how a run executes (tfn.config.EXECUTION_KEYS), which changes no result
 
 
 @pytest.mark.parametrize("path", EXPERIMENTS + sorted(glob.glob(os.path.join(CONFIGS, "base", "*.yaml"))),

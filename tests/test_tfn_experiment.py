@@ -129,15 +129,22 @@ def test_a_crashed_run_is_reported_and_rerun_from_its_checkpoint(grid):
     assert runs["flaky"]["state_before"] == "resume"
 
 
-def test_spread_evaluation_equals_the_in_process_one(grid):
-    """--eval-tasks 2: the episodes of each evaluation in two Ray tasks give the same evaluations
-    as the run that evaluated in its own process (same weights, same seeds, same episodes)."""
+@pytest.mark.parametrize("root, options", [
+    ("spread", ["--eval-tasks", "2"]),                                  # two Ray tasks, training waits
+    ("spread_background", ["--eval-tasks", "2", "eval.background=true"]),   # the same, training goes on
+    ("background", ["eval.background=true"]),                           # the run's own child process
+])
+def test_spread_and_background_evaluations_equal_the_in_process_one(grid, root, options):
+    """The episodes of each evaluation in two Ray tasks, or beside the training (in Ray tasks or in
+    the run's child process, which needs the program's registrations too), give the same
+    evaluations as the run that evaluated in its own process, waiting (same weights, same seeds,
+    same episodes)."""
     folder, configs, setup, _, _ = grid
     argv = ["--tasks", "FakePlace-3D", "--methods", "tfn", "--seeds", "0", "--protocol", "test",
-            "--root", str(folder / "spread"), "--configs", configs, "--eval-tasks", "2"]
+            "--root", str(folder / root), "--configs", configs, *options]
     assert experiment.main(argv, setup) == 0
     a = json.loads((folder / "runs" / "fake3d_tfn_test" / "seed_0" / "summary.json").read_text())
-    b = json.loads((folder / "spread" / "fake3d_tfn_test" / "seed_0" / "summary.json").read_text())
+    b = json.loads((folder / root / "fake3d_tfn_test" / "seed_0" / "summary.json").read_text())
     for x, y in zip(a["evaluations"], b["evaluations"], strict=True):
         assert (x["epoch"], x["success"], x["episodes"]) == (y["epoch"], y["success"], y["episodes"])
         assert x["mean_return"] == pytest.approx(y["mean_return"], rel=1e-9)

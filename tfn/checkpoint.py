@@ -35,11 +35,13 @@ def set_rng_state(state: dict) -> None:
     random.setstate((3, tuple(state["python"]), None))
 
 
-def save(path: str, policy: Policy, config: dict, **extra) -> None:
+def save(path: str, policy: Policy, config: dict, weights: dict | None = None, **extra) -> None:
+    """Write `policy`'s checkpoint (its weights, or `weights`: a state dict of the same policy,
+    e.g. the snapshot an evaluation rolled out) with `extra` entries, atomically."""
     payload = {"format": FORMAT, "version": VERSION, "method": policy.method_name,
                "task": policy.spec.task, "class_names": list(policy.spec.class_names),
                "action_dims": list(policy.spec.action_dims), "config": config,
-               "model": policy.state_dict(), **extra}
+               "model": policy.state_dict() if weights is None else weights, **extra}
     tmp = f"{path}.tmp-{os.getpid()}"
     torch.save(payload, tmp)
     os.replace(tmp, path)

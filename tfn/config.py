@@ -48,6 +48,7 @@ class EvalConfig:
     env_factory: str = "tasks"           # a registered env factory (tfn.rollout.ENV_FACTORIES), never code
     normalize: bool = True               # also run the demonstrator on the same seeds
     max_steps: int = 0                   # cap per episode (0: until the env ends the episode)
+    background: bool = False             # evaluate in a child process while training goes on (tfn.background)
 
 
 @dataclass
@@ -127,3 +128,18 @@ def load_config(path: str | None, overrides: list[str] = ()) -> Config:
 
 def config_to_dict(cfg: Config) -> dict:
     return dataclasses.asdict(cfg)
+
+
+EXECUTION_KEYS = ("train.progress", "train.threads", "eval.background")
+"""Keys that change how a run executes, never what it computes: a run may be resumed with other
+values, and runs that differ only in them belong to one table cell."""
+
+
+def without_execution_keys(config_dict: dict) -> dict:
+    """A copy of a config dict without EXECUTION_KEYS (nested sections as config_to_dict writes them)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in config_dict.items()}
+    for key in EXECUTION_KEYS:
+        section, name = key.split(".")
+        if isinstance(out.get(section), dict):
+            out[section].pop(name, None)
+    return out

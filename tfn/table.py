@@ -31,6 +31,7 @@ import sys
 import numpy as np
 import yaml
 
+from .config import EXECUTION_KEYS
 from .stats import protocol_statistic
 
 _SEED_DIR = re.compile(r"^seed_\d+$")
@@ -49,7 +50,7 @@ ROWS = {                                                                     # T
 }
 _FIRST_ABLATION = list(ROWS).index("toolflownet-noskip")
 RECIPE_KEYS = ("epochs", "num_demos", "eval_seeds")        # what a bare summary says of its recipe
-NOT_RECIPE = {"run_dir", "train.seed", "train.progress", "train.threads", "protocol_seeds"}
+NOT_RECIPE = {"run_dir", "train.seed", "protocol_seeds", *EXECUTION_KEYS}
 
 
 def row_name(summary: dict) -> str:

@@ -7,6 +7,9 @@ epoch and per evaluation), `latest.pt` (resumable state, written after every epo
 best evaluated snapshot), `demonstrator.json` (demonstrator success on the evaluation seeds) and
 `summary.json`. Rerunning the same command resumes from `latest.pt` and reaches the same result as an
 uninterrupted run. If the dataset folder does not exist, the task's generator makes it first.
+With `eval.background=true` the evaluations run in a child process while training goes on
+(tfn.background); `latest.pt` then also holds the weights of those still in flight, which a
+resumed run evaluates again.
 """
 from __future__ import annotations
 
@@ -25,7 +28,8 @@ import yaml
 from tasks.dataset import VIDEO_ONLY_OBSERVATION_KEYS, differing_keys
 
 from . import checkpoint
-from .config import Config, config_from_dict, config_to_dict, load_config
+from .background import BackgroundEvaluator, Finished
+from .config import Config, config_from_dict, config_to_dict, load_config, without_execution_keys
 from .data import FlowDataset, collate, to_device
 from .hardware import cpu_model
 from .provenance import code_version
@@ -121,13 +125,14 @@ def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _metrics_epoch(line: str) -> float:
-    """The epoch of a metrics.jsonl line; inf for a line that is not a record (the torn last line
-    of a run killed while appending), so that resuming drops it."""
+def _metrics_record(line: str) -> tuple[str, float]:
+    """(kind, epoch) of a metrics.jsonl line; ("", inf) for a line that is not a record (the torn
+    last line of a run killed while appending), so that resuming drops it."""
     try:
-        return int(json.loads(line)["epoch"])
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-        return math.inf
+        record = json.loads(line)
+        return str(record.get("kind", "")), int(record["epoch"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
+        return "", math.inf
 
 
 def with_defaults(config_dict: dict) -> dict:
@@ -153,10 +158,10 @@ def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(old, dict):
         raise ValueError(f"{path}: not a config mapping; use another run_dir")
-    old = with_defaults(old)
-    if old != config_dict:
+    old = without_execution_keys(with_defaults(old))
+    if old != without_execution_keys(config_dict):
         raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
-                         f"{differing_keys(old, config_dict)}); use another run_dir")
+                         f"{differing_keys(old, without_execution_keys(config_dict))}); use another run_dir")
 
 
 def open_eval_env(cfg: Config, spec: TaskSpec, demos):
@@ -208,8 +213,10 @@ def read_demonstrator(path: str, seeds: list[int]) -> float | None:
 class Workspace:
     """Wires dataset, policy, optimiser, evaluation and the run directory for one training seed."""
 
-    def __init__(self, cfg: Config):
-        self.cfg = cfg
+    def __init__(self, cfg: Config, setup=None):
+        """setup: a picklable function that a background evaluation's child process calls first
+        (the program's tfn.rollout registrations; eval.background)."""
+        self.cfg, self.setup = cfg, setup
         self.run_dir = cfg.run_dir
         os.makedirs(self.run_dir, exist_ok=True)
         tune_malloc()
@@ -239,6 +246,8 @@ class Workspace:
         self.epoch = 0
         self.history: list[dict] = []
         self.best_success = -1.0
+        self.pending: list[dict] = []     # evaluations in flight, in epoch order: {epoch, state[, job]}
+        self._background: BackgroundEvaluator | None = None
 
     # --- run directory -------------------------------------------------------------------------
     def _check_or_write_config(self) -> None:
@@ -260,10 +269,10 @@ class Workspace:
                    if k not in payload]
         if missing:
             raise ValueError(f"{path}: not a resumable checkpoint (it lacks {missing}); use another run_dir")
-        made = with_defaults(payload["config"])
-        if made != self.config_dict:
+        made, wanted = without_execution_keys(with_defaults(payload["config"])), without_execution_keys(self.config_dict)
+        if made != wanted:
             raise ValueError(f"{path}: this checkpoint was made by a run with another config (differs in "
-                             f"{differing_keys(made, self.config_dict)}); use another run_dir")
+                             f"{differing_keys(made, wanted)}); use another run_dir")
         checkpoint.load_weights(self.policy, payload)
         try:
             self.optimizer.load_state_dict(payload["optimizer"])
@@ -272,17 +281,28 @@ class Workspace:
         self.epoch = int(payload["epoch"])
         self.history = list(payload["history"])
         self.best_success = float(payload["best_success"])
+        self.pending = [{"epoch": int(e), "state": state} for e, state in sorted(payload.get("pending_evals", {}).items())]
         checkpoint.set_rng_state(payload["rng"])
-        # drop metrics lines written after that checkpoint (a run killed between log and save)
+        # drop metrics lines written after that checkpoint (a run killed between log and save): the
+        # epochs after it, and evaluations it had not yet collected (they run again)
+        evaluated = {int(h["epoch"]) for h in self.history}
         metrics = os.path.join(self.run_dir, "metrics.jsonl")
         if os.path.isfile(metrics):
             with open(metrics) as f:
-                lines = [ln for ln in f if ln.strip() and _metrics_epoch(ln) <= self.epoch]
+                lines = [ln for ln in f if ln.strip() and self._kept_on_resume(*_metrics_record(ln), evaluated)]
             write_atomic(metrics, "".join(lines).encode())
         print(f"[tfn.train] resumed {self.run_dir} at epoch {self.epoch}", file=sys.stderr)
 
+    def _kept_on_resume(self, kind: str, epoch: float, evaluated: set) -> bool:
+        return epoch <= self.epoch and (kind != "eval" or epoch in evaluated)
+
     def _save(self, name: str, **extra) -> None:
         checkpoint.save(os.path.join(self.run_dir, name), self.policy, self.config_dict, **extra)
+
+    def _save_latest(self) -> None:
+        self._save("latest.pt", epoch=self.epoch, optimizer=self.optimizer.state_dict(), history=self.history,
+                   best_success=self.best_success, rng=checkpoint.rng_state(),
+                   pending_evals={p["epoch"]: p["state"] for p in self.pending})
 
     # --- evaluation ----------------------------------------------------------------------------
     def rollouts(self, policy, seeds) -> list[dict]:
@@ -300,10 +320,59 @@ class Workspace:
         write_json(path, out)
         return out["success"]
 
-    def evaluate(self) -> dict:
-        results = self.rollouts(self.policy, self.eval_seeds)
-        return {"success": success_rate(results), "episodes": len(results),
-                "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0}
+    def spec_dict(self) -> dict:
+        return {"task": self.spec.task, "class_names": list(self.spec.class_names),
+                "action_dims": list(self.spec.action_dims)}
+
+    def weights(self) -> dict:
+        """A CPU copy of the policy's weights (what an evaluation in flight rolls out)."""
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()}
+
+    def start_evaluation(self, state: dict, seeds: list[int]):
+        """Begin the evaluation of the weights `state` on `seeds` -> an evaluation in flight
+        (tfn.background: done(), result() -> (episode records, seconds)). With eval.background
+        it runs in a child process while training goes on; otherwise here and now, with this
+        process's policy (tfn.experiment spreads it over Ray tasks instead)."""
+        if self.cfg.eval.background:
+            if self._background is None:
+                self._background = BackgroundEvaluator(self.setup)
+            return self._background.submit(self.config_dict, self.spec_dict(), state, seeds)
+        t0 = time.perf_counter()
+        live = self.policy.state_dict()
+        current = all(torch.equal(live[k].detach().cpu(), v) for k, v in state.items())
+        if not current:               # resumed with an evaluation of earlier weights in flight
+            trained = self.weights()
+            self.policy.load_state_dict(state)
+        try:
+            results = self.rollouts(self.policy, seeds)
+        finally:
+            if not current:
+                self.policy.load_state_dict(trained)
+        return Finished(results, time.perf_counter() - t0)
+
+    def _submit_evaluation(self, epoch: int, state: dict) -> None:
+        self.pending.append({"epoch": epoch, "state": state, "job": self.start_evaluation(state, self.eval_seeds)})
+
+    def collect_evaluations(self, demo_success, wait: bool) -> bool:
+        """Record the evaluations in flight that have finished, in epoch order (`wait`: all of
+        them); the best one so far becomes best.pt, with the weights it evaluated. -> whether any
+        was recorded."""
+        recorded = False
+        while self.pending and (wait or self.pending[0]["job"].done()):
+            p = self.pending[0]
+            results, seconds = p["job"].result()
+            self.pending.pop(0)
+            ev = {"success": success_rate(results), "episodes": len(results),
+                  "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0}
+            ev["normalized_success"] = ev["success"] / demo_success if demo_success else None
+            ev.update(epoch=p["epoch"], kind="eval", time_s=round(seconds, 3))
+            self.history.append(ev)
+            self._log(ev)
+            if ev["success"] > self.best_success:
+                self.best_success = ev["success"]
+                self._save("best.pt", epoch=p["epoch"], eval=ev, weights=p["state"])
+            recorded = True
+        return recorded
 
     # --- training ------------------------------------------------------------------------------
     def train_epoch(self) -> dict:
@@ -333,27 +402,31 @@ class Workspace:
         self._resume()
         closed_loop = cfg.eval.episodes > 0      # 0: recorded demonstrations, no env to roll out in
         demo_success = self.demonstrator_success() if closed_loop else None
+        wait = not cfg.eval.background
         t_start = time.time()
-        while self.epoch < cfg.train.epochs:
-            t0 = time.time()
-            metrics = self.train_epoch()
-            self.epoch += 1
-            record = {"epoch": self.epoch, "kind": "train", "time_s": round(time.time() - t0, 3), **metrics}
-            self._log(record)
-            if not closed_loop and self.epoch == cfg.train.epochs:
-                self._save("best.pt", epoch=self.epoch)          # nothing to select by: the last weights
-            elif closed_loop and (self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs):
-                t1 = time.time()
-                ev = self.evaluate()
-                ev["normalized_success"] = ev["success"] / demo_success if demo_success else None
-                ev.update(epoch=self.epoch, kind="eval", time_s=round(time.time() - t1, 3))
-                self.history.append(ev)
-                self._log(ev)
-                if ev["success"] > self.best_success:
-                    self.best_success = ev["success"]
-                    self._save("best.pt", epoch=self.epoch, eval=ev)
-            self._save("latest.pt", epoch=self.epoch, optimizer=self.optimizer.state_dict(),
-                       history=self.history, best_success=self.best_success, rng=checkpoint.rng_state())
+        try:
+            resumed, self.pending = self.pending, []
+            for p in resumed:                  # evaluations the interrupted run had in flight
+                self._submit_evaluation(p["epoch"], p["state"])
+            self.collect_evaluations(demo_success, wait)
+            while self.epoch < cfg.train.epochs:
+                t0 = time.time()
+                metrics = self.train_epoch()
+                self.epoch += 1
+                record = {"epoch": self.epoch, "kind": "train", "time_s": round(time.time() - t0, 3), **metrics}
+                self._log(record)
+                if not closed_loop and self.epoch == cfg.train.epochs:
+                    self._save("best.pt", epoch=self.epoch)          # nothing to select by: the last weights
+                elif closed_loop and (self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs):
+                    self._submit_evaluation(self.epoch, self.weights())
+                self.collect_evaluations(demo_success, wait)
+                self._save_latest()
+            if self.collect_evaluations(demo_success, wait=True):
+                self._save_latest()
+        finally:
+            if self._background is not None:
+                self._background.close(cancel=True)
+                self._background = None
         summary = self.summary(demo_success, time.time() - t_start)
         write_json(os.path.join(self.run_dir, "summary.json"), summary, indent=1)
         return summary

@@ -22,3 +22,4 @@ eval:
   every_epochs: 5             # paper: 25
   episodes: 25                # held-out seeds seed_start .. seed_start + 24, as the paper
   seed_start: 100000
+  background: true            # evaluate beside the training, on the second core (tfn.background)

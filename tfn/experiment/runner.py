@@ -18,7 +18,10 @@ Ray: by default an embedded local Ray with one CPU slot per free core (a run per
 run where the config's device is `cuda`, or `auto` and the cluster has GPUs); `--address`
 connects to a running cluster instead (the same code path: the root, the datasets and this
 checkout must be at the same paths on every node). `--eval-tasks N` spreads each evaluation's
-episodes over N Ray tasks. A crashed run does not stop the grid: the runner reports it with its
+episodes over N Ray tasks. With `eval.background` (the `cpu` protocol's setting) a run's
+evaluations go on beside its training, in a child process or in those Ray tasks; the child is
+not a Ray task, so on a cluster give each run a CPU for it (`--cpus-per-run 2`: one torch thread
+and the child). A crashed run does not stop the grid: the runner reports it with its
 error in `ROOT/grid_summary.json` and exits 1. Refused before anything runs: unknown tasks,
 methods or protocols (the message lists what exists), a run directory that holds a run of
 another config (naming the differing keys), evaluation seeds among the demonstrations' env seeds.

@@ -71,7 +71,9 @@ def demonstrator_run(cfg_dict: dict, cwd: str, setup=None, dataset: dict | None 
 
 def train_run(cfg_dict: dict, cwd: str, eval_tasks: int = 0, threads: int = 1, setup=None,
               dataset: dict | None = None, demonstrator: dict | None = None) -> dict:
-    """One run (tfn.train.Workspace, resumed from its latest.pt), timed; `dataset` is the result of
+    """One run (tfn.train.Workspace, resumed from its latest.pt) on `threads` CPUs, timed (with
+    eval.background its evaluations run in a child process on one of them, which Ray does not
+    see: the machine's second core where a run is given one); `dataset` is the result of
     its prepare_dataset task (passed so that Ray starts the run after it), `demonstrator` that of
     its demonstrator_run task (None: the run evaluates the demonstrator itself), written as the
     run's demonstrator.json unless that already holds the same seeds."""
@@ -86,13 +88,13 @@ def train_run(cfg_dict: dict, cwd: str, eval_tasks: int = 0, threads: int = 1, s
     cfg = config_from_dict(cfg_dict)
     if demonstrator is not None:
         _adopt_demonstrator(cfg, demonstrator)
-    if not cfg.train.threads:
-        torch.set_num_threads(max(1, int(threads)))
+    if not cfg.train.threads:   # a background evaluation (eval.background) takes one of the run's CPUs
+        torch.set_num_threads(max(1, int(threads) - int(cfg.eval.background)))
     latest = os.path.join(cfg.run_dir, "latest.pt")
     resumed = int(checkpoint.load_raw(latest)["epoch"]) if os.path.isfile(latest) else None
     cls = Workspace if eval_tasks <= 1 else _spread_workspace(eval_tasks, cwd, setup)
     with dataset_lock(cfg.data.path):
-        ws = cls(cfg)
+        ws = cls(cfg, setup=setup)
     t_ready = time.time()
     summary = ws.run()
     t_end = time.time()
@@ -116,25 +118,33 @@ def _adopt_demonstrator(cfg, demonstrator: dict) -> None:
         write_json(path, {k: demonstrator[k] for k in ("seeds", "success", "episodes")})
 
 
-def episodes_chunk(cfg_dict: dict, spec: dict, state, seeds: list[int], cwd: str, setup=None) -> list[dict]:
-    """Evaluation episodes from `seeds` in a Ray task: the policy rebuilt from its weights on the
-    CPU (`state` None: the demonstrator)."""
-    from tasks.dataset import DemoDataset
-
-    from ..config import config_from_dict
-    from ..policies import TaskSpec, build_policy
-    from ..train import rollouts
+def episodes_chunk(cfg_dict: dict, spec: dict, state, seeds: list[int], cwd: str, setup=None) -> tuple[list[dict], float]:
+    """Evaluation episodes from `seeds` in a Ray task (tfn.background.evaluate_weights: the policy
+    rebuilt from its weights on the CPU; `state` None: the demonstrator) -> (records, seconds)."""
+    from ..background import evaluate_weights
 
     _enter(cwd, setup)
-    cfg = config_from_dict(cfg_dict)
-    task_spec = TaskSpec(**spec)
-    policy = None
-    if state is not None:
-        policy = build_policy(cfg.policy, task_spec)
-        policy.load_state_dict(state)
-        policy.set_compute_dtype("cpu")
-        policy.eval()
-    return rollouts(cfg, task_spec, DemoDataset(cfg.data.path, task=cfg.task), policy, seeds)
+    return evaluate_weights(cfg_dict, spec, state, seeds)
+
+
+class RayEvaluation:
+    """An evaluation in flight as Ray tasks over contiguous seed chunks (tfn.background's
+    done() / result() -> (records in seed order, seconds: its longest chunk))."""
+
+    def __init__(self, refs: list):
+        self.refs = refs
+
+    def done(self) -> bool:
+        import ray
+
+        ready, _ = ray.wait(self.refs, num_returns=len(self.refs), timeout=0)
+        return len(ready) == len(self.refs)
+
+    def result(self) -> tuple[list[dict], float]:
+        import ray
+
+        parts = ray.get(self.refs)
+        return [r for records, _ in parts for r in records], max((s for _, s in parts), default=0.0)
 
 
 def _spread_workspace(num_tasks: int, cwd: str, setup):
@@ -147,14 +157,19 @@ def _spread_workspace(num_tasks: int, cwd: str, setup):
     remote = ray.remote(num_cpus=1)(episodes_chunk)
 
     class SpreadWorkspace(Workspace):
-        def rollouts(self, policy, seeds):
+        def _spread(self, state, seeds) -> RayEvaluation:
             seeds = list(seeds)
-            state = None if policy is None else ray.put({k: v.detach().cpu() for k, v in policy.state_dict().items()})
-            spec = {"task": self.spec.task, "class_names": list(self.spec.class_names),
-                    "action_dims": list(self.spec.action_dims)}
+            state = None if state is None else ray.put(state)
             size = -(-len(seeds) // num_tasks)
             chunks = [seeds[i:i + size] for i in range(0, len(seeds), size)]
-            parts = ray.get([remote.remote(self.config_dict, spec, state, c, cwd, setup) for c in chunks])
-            return [r for part in parts for r in part]
+            return RayEvaluation([remote.remote(self.config_dict, self.spec_dict(), state, c, cwd, setup)
+                                  for c in chunks])
+
+        def rollouts(self, policy, seeds):
+            state = None if policy is None else {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+            return self._spread(state, seeds).result()[0]
+
+        def start_evaluation(self, state, seeds):
+            return self._spread(state, seeds)
 
     return SpreadWorkspace
