@@ -92,3 +92,47 @@ def test_a_failing_background_evaluation_stops_the_run_naming_its_error(tmp_path
     cfg = load_config(_config(tmp_path, "nosetup", epochs=1), ["eval.background=true"])
     with pytest.raises(ValueError, match="unknown env factory 'fake'"):
         tfn_train.Workspace(cfg).run()
+
+
+def register_slow_fake(seconds: float) -> None:
+    """The child's setup for an evaluation that takes `seconds` per episode: the fake task under
+    the name "fake", its reset slowed down."""
+    import time
+
+    from tfn.rollout import register_env_factory
+
+    def slow(task, **overrides):
+        env = test_tfn_fake_env.make(task, **overrides)
+        reset = env.reset
+
+        def slow_reset(**kwargs):
+            time.sleep(seconds)
+            return reset(**kwargs)
+
+        env.reset = slow_reset
+        return env
+
+    register_env_factory("fake", slow)
+
+
+def test_ctrl_c_does_not_wait_for_an_evaluation_in_flight(tmp_path, monkeypatch):
+    """A run stopped while its child evaluates (episodes of 60 s) stops at once and leaves no
+    child behind; latest.pt keeps the evaluation's weights for the resumed run."""
+    import multiprocessing
+    import time
+
+    cfg = load_config(_config(tmp_path, "slow", epochs=3), ["eval.background=true", "eval.normalize=false"])
+    original = tfn_train.Workspace.train_epoch
+
+    def dies_in_third(self):
+        if self.epoch == 2:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", dies_in_third)
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        tfn_train.Workspace(cfg, setup=functools.partial(register_slow_fake, 60.0)).run()
+    assert time.perf_counter() - t0 < 30.0
+    assert multiprocessing.active_children() == []
+    assert sorted(checkpoint.load_raw(str(tmp_path / "slow" / "latest.pt"))["pending_evals"]) == [1, 2]

@@ -7,15 +7,14 @@ about its training time plus its last evaluation instead of the sum of all of th
 (docs/performance.md has the measurement). The results do not change: an evaluation depends only
 on the weights it is given and the episode seeds (tests/test_tfn_background.py).
 
-An evaluation in flight is an object with `done()` and `result()`, as a
-`concurrent.futures.Future`: `result()` -> (episode records in seed order, seconds it took).
+An evaluation in flight is an object with `done()` and `result()`: `result()` -> (episode records
+in seed order, seconds it took), raising the evaluation's error if it failed.
 """
 from __future__ import annotations
 
 import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 
 class Finished:
@@ -67,6 +66,19 @@ def _child_start(cwd: str, setup, sim_threads: int) -> None:
         setup()
 
 
+class _Running:
+    """An evaluation submitted to the child (a multiprocessing AsyncResult)."""
+
+    def __init__(self, async_result):
+        self._async = async_result
+
+    def done(self) -> bool:
+        return self._async.ready()
+
+    def result(self) -> tuple[list[dict], float]:
+        return self._async.get()
+
+
 class BackgroundEvaluator:
     """One child process (started on first use, spawned: no state of the parent is inherited)
     that runs `evaluate_weights` calls in the order they were submitted.
@@ -77,17 +89,21 @@ class BackgroundEvaluator:
 
     def __init__(self, setup=None, sim_threads: int = 1):
         self.setup, self.sim_threads = setup, int(sim_threads)
-        self._pool: ProcessPoolExecutor | None = None
+        self._pool = None
 
-    def submit(self, cfg_dict: dict, spec: dict, state: dict | None, seeds: list[int]):
+    def submit(self, cfg_dict: dict, spec: dict, state: dict | None, seeds: list[int]) -> _Running:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_child_start,
-                                             initargs=(os.getcwd(), self.setup, self.sim_threads))
-        return self._pool.submit(evaluate_weights, cfg_dict, spec, state, list(seeds))
+            self._pool = multiprocessing.get_context("spawn").Pool(
+                1, initializer=_child_start, initargs=(os.getcwd(), self.setup, self.sim_threads))
+        return _Running(self._pool.apply_async(evaluate_weights, (cfg_dict, spec, state, list(seeds))))
 
-    def close(self, cancel: bool = False) -> None:
-        """Stop the child (after what it runs now; `cancel`: drop what has not started)."""
+    def close(self, wait: bool = True) -> None:
+        """Stop the child: after what it was given (`wait`), or at once, dropping that (a run
+        that stops on an error or Ctrl-C does not wait minutes for an evaluation it discards)."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=cancel)
+            if wait:
+                self._pool.close()
+                self._pool.join()
+            else:
+                self._pool.terminate()
             self._pool = None

@@ -423,9 +423,9 @@ class Workspace:
                 self._save_latest()
             if self.collect_evaluations(demo_success, wait=True):
                 self._save_latest()
-        finally:
+        finally:   # every evaluation is collected by now, unless the run stops on an error or Ctrl-C
             if self._background is not None:
-                self._background.close(cancel=True)
+                self._background.close(wait=not self.pending)
                 self._background = None
         summary = self.summary(demo_success, time.time() - t_start)
         write_json(os.path.join(self.run_dir, "summary.json"), summary, indent=1)
