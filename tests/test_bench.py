@@ -13,6 +13,8 @@ import pytest
     ("tasks", ["scoopball_4d_episode_s", "scoopball_6d_episode_s", "pourwater_3d_episode_s"]),
     ("tfn", ["train_step_s_2000", "infer_ms_2000", "serve_roundtrip_ms_2000", "serve_overhead_ms_2000",
              "serve_transport_ms_2000"]),
+    ("overlap", ["overlap_train_step_s", "overlap_train_step_beside_s", "overlap_episodes_s",
+                 "overlap_episodes_beside_s", "overlap_gain"]),
 ])
 def test_bench_suite_ends_with_json(suite, keys):
     extra = ["--no-compile"] if suite == "sim" else []

@@ -53,7 +53,7 @@ def evaluate_weights(cfg_dict: dict, spec: dict, state: dict | None, seeds: list
     return results, time.perf_counter() - t0
 
 
-def _child_start(cwd: str, setup, sim_threads: int) -> None:
+def child_start(cwd: str, setup, sim_threads: int) -> None:
     """The child's preamble: the parent's folder (configs hold relative paths), one torch thread and
     `sim_threads` simulator threads unless FLUIDSIM_CPU_THREADS is set (the parent trains on the
     other core), and the program's registrations (tfn.rollout.register_*)."""
@@ -94,7 +94,7 @@ class BackgroundEvaluator:
     def submit(self, cfg_dict: dict, spec: dict, state: dict | None, seeds: list[int]) -> _Running:
         if self._pool is None:
             self._pool = multiprocessing.get_context("spawn").Pool(
-                1, initializer=_child_start, initargs=(os.getcwd(), self.setup, self.sim_threads))
+                1, initializer=child_start, initargs=(os.getcwd(), self.setup, self.sim_threads))
         return _Running(self._pool.apply_async(evaluate_weights, (cfg_dict, spec, state, list(seeds))))
 
     def close(self, wait: bool = True) -> None:

@@ -1,4 +1,4 @@
-"""Throughput benchmarks: `python -m tools.bench {sim,render,tfn,tasks,all} [--json]`.
+"""Throughput benchmarks: `python -m tools.bench {sim,render,tfn,tasks,overlap,all} [--json]`.
 
 Each suite lives in its own module (`tools/bench_<suite>.py`) with a `run(args) -> dict` function
 and an `add_arguments(parser)` function. With `--json` the last line printed is one JSON object, which names the CPU (`lscpu`'s model name)
@@ -11,7 +11,7 @@ import importlib
 import json
 import sys
 
-SUITES = ("sim", "render", "tfn", "tasks")
+SUITES = ("sim", "render", "tfn", "tasks", "overlap")
 
 
 def main(argv: list[str] | None = None) -> int:
