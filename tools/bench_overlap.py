@@ -5,7 +5,9 @@ Three phases at the `cpu` protocol's sizes (512 points, 16 neighbours, batch 24 
 thread, as a tfn.experiment run trains): training steps on tools.bench_tfn's synthetic clouds;
 closed-loop episodes of `--task` with an untrained ToolFlowNet in a child process set up as
 tfn.background's (one torch thread, one simulator thread); and both at once, the parent training
-until the child's episodes are done. The same seeds in both episode phases.
+until the child's episodes are done. The same seeds in every episode phase; the phases alone run
+before and after the one at once (the machine's speed drifts within minutes) and their mean is
+the figure alone.
 
 Keys: `overlap_train_step_s` and `overlap_train_step_beside_s` (median training step, alone and
 beside the episodes), `overlap_episodes_s` and `overlap_episodes_beside_s` (the episodes' time,
@@ -73,11 +75,11 @@ def run(args) -> dict:
     seeds = list(range(100000, 100000 + n_ep))
     pool = multiprocessing.get_context("spawn").Pool(1, initializer=child_start, initargs=(os.getcwd(), None, 1))
     try:
-        pool.apply(_episodes, (args.task, [99999]))              # warm-up: imports, kernels, caches
+        pool.apply(_episodes, (args.task, seeds[:1]))            # warm-up: imports, kernels, caches
         for _ in range(2):
             step()
         alone = [step() for _ in range(n_steps)]
-        episodes_alone = pool.apply(_episodes, (args.task, seeds))
+        episodes_alone = [pool.apply(_episodes, (args.task, seeds))]
         t0 = time.perf_counter()
         pending = pool.apply_async(_episodes, (args.task, seeds))
         beside = []
@@ -85,9 +87,12 @@ def run(args) -> dict:
             beside.append(step())
         wall = time.perf_counter() - t0
         episodes_beside = pending.get()
+        episodes_alone.append(pool.apply(_episodes, (args.task, seeds)))
+        alone += [step() for _ in range(n_steps)]
     finally:
         pool.terminate()
     step_alone, step_beside = float(np.median(alone)), float(np.median(beside))
+    episodes_alone = float(np.mean(episodes_alone))
     gain = (len(beside) * step_alone + episodes_alone) / wall
     out = {"overlap_task": args.task, "overlap_episodes": n_ep,
            "overlap_train_step_s": round(step_alone, 4), "overlap_train_step_beside_s": round(step_beside, 4),
