@@ -15,7 +15,7 @@ from tfn import train as tfn_train
 from tfn.config import load_config
 
 import test_tfn_fake_env  # noqa: F401  (registers the "fake" env factory and generator here)
-from test_tfn_train import _config
+from test_tfn_train import _config, interrupt_after_epoch
 
 REGISTER_FAKE = functools.partial(importlib.import_module, "test_tfn_fake_env")
 """The child's setup: importing the fake task's module registers it there too."""
@@ -64,14 +64,7 @@ class _InFlight:
 
 def test_a_run_killed_with_evaluations_in_flight_resumes_them(tmp_path, monkeypatch):
     full = _run(tmp_path, "full", False)
-    original = tfn_train.Workspace.train_epoch
-
-    def dies_in_third(self):
-        if self.epoch == 2:
-            raise KeyboardInterrupt
-        return original(self)
-
-    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", dies_in_third)
+    interrupt_after_epoch(monkeypatch, 2)
     monkeypatch.setattr(tfn_train.Workspace, "start_evaluation", lambda self, state, seeds: _InFlight())
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, "killed", True)
@@ -122,14 +115,7 @@ def test_ctrl_c_does_not_wait_for_an_evaluation_in_flight(tmp_path, monkeypatch)
     import time
 
     cfg = load_config(_config(tmp_path, "slow", epochs=3), ["eval.background=true", "eval.normalize=false"])
-    original = tfn_train.Workspace.train_epoch
-
-    def dies_in_third(self):
-        if self.epoch == 2:
-            raise KeyboardInterrupt
-        return original(self)
-
-    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", dies_in_third)
+    interrupt_after_epoch(monkeypatch, 2)
     t0 = time.perf_counter()
     with pytest.raises(KeyboardInterrupt):
         tfn_train.Workspace(cfg, setup=functools.partial(register_slow_fake, 60.0)).run()

@@ -57,18 +57,25 @@ def test_train_then_evaluate_writes_summary(tmp_path, capsys):
     assert (run / "videos" / "episode_100000.mp4").is_file()
 
 
+def interrupt_after_epoch(monkeypatch, epoch: int):
+    """Make every Workspace raise KeyboardInterrupt (Ctrl-C) when it starts training epoch
+    `epoch` + 1; -> the original train_epoch, to put back."""
+    original = tfn_train.Workspace.train_epoch
+
+    def interrupted(self):
+        if self.epoch == epoch:
+            raise KeyboardInterrupt
+        return original(self)
+
+    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", interrupted)
+    return original
+
+
 def test_resume_reaches_the_same_result(tmp_path, monkeypatch):
     """Killed after epoch 2 of 3 then rerun == uninterrupted run (bitwise: same ops, same RNG states)."""
     tfn_train.main(["--config", _config(tmp_path, "full", epochs=3)])
     cfg_path = _config(tmp_path, "killed", epochs=3)
-    original = tfn_train.Workspace.train_epoch
-
-    def dies_in_third(self):
-        if self.epoch == 2:
-            raise KeyboardInterrupt
-        return original(self)
-
-    monkeypatch.setattr(tfn_train.Workspace, "train_epoch", dies_in_third)
+    original = interrupt_after_epoch(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         tfn_train.main(["--config", cfg_path])
     monkeypatch.setattr(tfn_train.Workspace, "train_epoch", original)
