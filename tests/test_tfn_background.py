@@ -65,7 +65,7 @@ class _InFlight:
 def test_a_run_killed_with_evaluations_in_flight_resumes_them(tmp_path, monkeypatch):
     full = _run(tmp_path, "full", False)
     interrupt_after_epoch(monkeypatch, 2)
-    monkeypatch.setattr(tfn_train.Workspace, "start_evaluation", lambda self, state, seeds: _InFlight())
+    monkeypatch.setattr(tfn_train.Workspace, "start_evaluation", lambda self, state, seeds, current=True: _InFlight())
     with pytest.raises(KeyboardInterrupt):
         _run(tmp_path, "killed", True)
     latest = checkpoint.load_raw(str(tmp_path / "killed" / "latest.pt"))

@@ -158,10 +158,10 @@ def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
         raise ValueError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(old, dict):
         raise ValueError(f"{path}: not a config mapping; use another run_dir")
-    old = without_execution_keys(with_defaults(old))
-    if old != without_execution_keys(config_dict):
+    old, new = without_execution_keys(with_defaults(old)), without_execution_keys(config_dict)
+    if old != new:
         raise ValueError(f"{path}: this run directory holds a run with another config (differs in "
-                         f"{differing_keys(old, without_execution_keys(config_dict))}); use another run_dir")
+                         f"{differing_keys(old, new)}); use another run_dir")
 
 
 def open_eval_env(cfg: Config, spec: TaskSpec, demos):
@@ -328,19 +328,18 @@ class Workspace:
         """A CPU copy of the policy's weights (what an evaluation in flight rolls out)."""
         return {k: v.detach().to("cpu", copy=True) for k, v in self.policy.state_dict().items()}
 
-    def start_evaluation(self, state: dict, seeds: list[int]):
+    def start_evaluation(self, state: dict, seeds: list[int], current: bool = True):
         """Begin the evaluation of the weights `state` on `seeds` -> an evaluation in flight
         (tfn.background: done(), result() -> (episode records, seconds)). With eval.background
         it runs in a child process while training goes on; otherwise here and now, with this
-        process's policy (tfn.experiment spreads it over Ray tasks instead)."""
+        process's policy (`current`: `state` is its weights; else they are swapped in for the
+        evaluation). tfn.experiment spreads it over Ray tasks instead."""
         if self.cfg.eval.background:
             if self._background is None:
                 self._background = BackgroundEvaluator(self.setup)
             return self._background.submit(self.config_dict, self.spec_dict(), state, seeds)
         t0 = time.perf_counter()
-        live = self.policy.state_dict()
-        current = all(torch.equal(live[k].detach().cpu(), v) for k, v in state.items())
-        if not current:               # resumed with an evaluation of earlier weights in flight
+        if not current:
             trained = self.weights()
             self.policy.load_state_dict(state)
         try:
@@ -350,8 +349,9 @@ class Workspace:
                 self.policy.load_state_dict(trained)
         return Finished(results, time.perf_counter() - t0)
 
-    def _submit_evaluation(self, epoch: int, state: dict) -> None:
-        self.pending.append({"epoch": epoch, "state": state, "job": self.start_evaluation(state, self.eval_seeds)})
+    def _submit_evaluation(self, epoch: int, state: dict, current: bool) -> None:
+        job = self.start_evaluation(state, self.eval_seeds, current)
+        self.pending.append({"epoch": epoch, "state": state, "job": job})
 
     def collect_evaluations(self, demo_success, wait: bool) -> bool:
         """Record the evaluations in flight that have finished, in epoch order (`wait`: all of
@@ -407,7 +407,7 @@ class Workspace:
         try:
             resumed, self.pending = self.pending, []
             for p in resumed:                  # evaluations the interrupted run had in flight
-                self._submit_evaluation(p["epoch"], p["state"])
+                self._submit_evaluation(p["epoch"], p["state"], current=False)
             self.collect_evaluations(demo_success, wait)
             while self.epoch < cfg.train.epochs:
                 t0 = time.time()
@@ -418,7 +418,7 @@ class Workspace:
                 if not closed_loop and self.epoch == cfg.train.epochs:
                     self._save("best.pt", epoch=self.epoch)          # nothing to select by: the last weights
                 elif closed_loop and (self.epoch % cfg.eval.every_epochs == 0 or self.epoch == cfg.train.epochs):
-                    self._submit_evaluation(self.epoch, self.weights())
+                    self._submit_evaluation(self.epoch, self.weights(), current=True)
                 self.collect_evaluations(demo_success, wait)
                 self._save_latest()
             if self.collect_evaluations(demo_success, wait=True):

@@ -169,7 +169,7 @@ def _spread_workspace(num_tasks: int, cwd: str, setup):
             state = None if policy is None else {k: v.detach().cpu() for k, v in policy.state_dict().items()}
             return self._spread(state, seeds).result()[0]
 
-        def start_evaluation(self, state, seeds):
+        def start_evaluation(self, state, seeds, current=True):
             return self._spread(state, seeds)
 
     return SpreadWorkspace
