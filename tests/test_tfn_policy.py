@@ -161,6 +161,38 @@ def test_flow_labels_follow_the_convention(tmp_path):
     assert torch.equal(small[0]["pos"], small[0]["pos"]) and len(small[0]["pos"]) == 50
 
 
+def test_resampled_clouds_change_by_epoch_and_repeat_by_seed(tmp_path):
+    """resample: each epoch draws another subsample of a cloud (the same one again for the same
+    epoch), its labels follow it, and over the epochs every point is seen; without resample the
+    draw is the fixed per-step one at every epoch."""
+    rng = np.random.default_rng(4)
+    pivot = np.array([0.3, 0.25, 0.12])
+    obs = _obs(rng, pivot)
+    action = np.array([1e-3, -2e-3, 0, 0, 0, 1e-2])
+    demos = _write_demo_dataset(tmp_path, [obs], [action], [pivot])
+    fixed, fresh = FlowDataset(demos, 50, 250.0), FlowDataset(demos, 50, 250.0, resample=True)
+    first = fixed[0]["pos"]
+    fixed.set_epoch(3)
+    assert torch.equal(fixed[0]["pos"], first)
+    draws = []
+    for epoch in range(40):
+        fresh.set_epoch(epoch)
+        s = fresh[0]
+        assert torch.equal(s["pos"], fresh[0]["pos"]) and len(s["pos"]) == 50
+        p = s["pos"].double().numpy()
+        tool = s["tool"].numpy()
+        want = np.where(tool[:, None], _true_flow(p, action, pivot) * 250, 0)
+        np.testing.assert_allclose(s["flow"].numpy(), want, atol=1e-4)
+        draws.append(s["pos"])
+    assert not torch.equal(draws[0], draws[1])
+    seen = np.unique(torch.cat(draws).numpy(), axis=0)
+    assert len(seen) == len(np.unique(obs["points"], axis=0))     # (1 - 50/M)^40 < 1e-4 per point
+    # a cloud of at most max_points is never subsampled, resample or not
+    whole = FlowDataset(demos, 1000, 250.0, resample=True)
+    whole.set_epoch(5)
+    np.testing.assert_array_equal(whole[0]["pos"].numpy(), obs["points"])
+
+
 def test_losses_zero_at_truth_and_tool_only():
     """PM and consistency vanish for the true motion and ignore non-tool points."""
     rng = np.random.default_rng(3)

@@ -71,10 +71,12 @@ def interrupt_after_epoch(monkeypatch, epoch: int):
     return original
 
 
-def test_resume_reaches_the_same_result(tmp_path, monkeypatch):
-    """Killed after epoch 2 of 3 then rerun == uninterrupted run (bitwise: same ops, same RNG states)."""
-    tfn_train.main(["--config", _config(tmp_path, "full", epochs=3)])
-    cfg_path = _config(tmp_path, "killed", epochs=3)
+@pytest.mark.parametrize("resample", [False, True])
+def test_resume_reaches_the_same_result(tmp_path, monkeypatch, resample):
+    """Killed after epoch 2 of 3 then rerun == uninterrupted run (bitwise: same ops, same RNG states),
+    with the clouds' subsamples fixed or drawn anew every epoch (the fake clouds have 71 points)."""
+    tfn_train.main(["--config", _config(tmp_path, "full", epochs=3, resample_points=resample)])
+    cfg_path = _config(tmp_path, "killed", epochs=3, resample_points=resample)
     original = interrupt_after_epoch(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         tfn_train.main(["--config", cfg_path])

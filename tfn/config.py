@@ -34,6 +34,7 @@ class TrainConfig:
     lr: float = 1e-4                     # Adam
     seed: int = 0
     cache_plans: bool = True             # cache sampling/neighbour indices per sample (same result)
+    resample_points: bool = False        # a new subsample of each cloud over policy.max_points every epoch
     compile: bool = False                # torch.compile the MLPs (experimental: slower here, 20-50 s warm-up)
     threads: int = 0                     # torch threads (0: torch's default)
     device: str = "cpu"                  # "cpu", "cuda", or "auto": CUDA when present (the paper protocol)

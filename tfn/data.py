@@ -32,8 +32,10 @@ IMAGE_KEYS = ("rgb", "depth", "seg_class")
 
 
 def prepare_cloud(points: np.ndarray, classes: np.ndarray, num_classes: int, max_points: int,
-                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Validate and subsample one observed cloud: -> (points (M, 3) float32, classes (M,) int64)."""
+                  seed: int | Sequence[int] = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Validate and subsample one observed cloud: -> (points (M, 3) float32, classes (M,) int64).
+    A cloud of more than `max_points` keeps a uniform draw of them without replacement (numpy's
+    generator seeded by `seed`, an int or a sequence of ints), in their original order."""
     points = np.asarray(points, dtype=np.float32)
     classes = np.asarray(classes).astype(np.int64).reshape(-1)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -69,6 +71,10 @@ class FlowDataset(torch.utils.data.Dataset):
         segmentation: the plan includes the feature propagation neighbours.
         episodes: indices of the episodes to use (default all).
         images: add the camera images (IMAGE_KEYS) to each sample; None: when the dataset has them.
+        resample: draw each cloud's subsample anew every epoch (`set_epoch`), seeded by episode
+            seed, t and epoch, so that over the epochs the network sees all of a cloud's points
+            and cannot learn one fixed draw by heart; False: one draw per step for every epoch
+            (its plan cached). Only clouds of more than max_points are subsampled at all.
 
     A sample: pos (M, 3), x (M, C) one-hot, tool (M,) bool, flow (M, 3) scaled label, pivot (3,),
     action (6,) metres/radians, rot_gt (3, 3), t_gt (3,) (q -> R q + t0 in metres), plan (dict);
@@ -76,7 +82,8 @@ class FlowDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, demos, max_points: int, scale: float, hierarchy: Hierarchy | None = None,
-                 segmentation: bool = True, episodes: Sequence[int] | None = None, images: bool | None = None):
+                 segmentation: bool = True, episodes: Sequence[int] | None = None, images: bool | None = None,
+                 resample: bool = False):
         has_images = getattr(demos, "image_size", None) is not None
         if images and not has_images:
             raise ValueError(f"{getattr(demos, 'path', 'the dataset')}: has no camera images; record one with "
@@ -86,6 +93,7 @@ class FlowDataset(torch.utils.data.Dataset):
         self.num_classes = len(demos.class_names)
         self.max_points, self.scale = int(max_points), float(scale)
         self.hierarchy, self.segmentation = hierarchy, segmentation
+        self.resample, self.epoch = bool(resample), 0
         episodes = range(demos.num_episodes) if episodes is None else episodes
         self.items = [(int(i), t) for i in episodes for t in range(demos.episode_length(int(i)))]
         self._plans: dict[int, dict] = {}
@@ -93,10 +101,15 @@ class FlowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.items)
 
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose subsamples the next samples draw (resample only; 0 before training)."""
+        self.epoch = int(epoch)
+
     def __getitem__(self, k: int) -> dict:
         i, t = self.items[k]
         step = self.demos.step(i, t)
-        seed = int(self.demos.manifest["episodes"][i]["seed"]) * 100003 + t
+        episode_seed = int(self.demos.manifest["episodes"][i]["seed"])
+        seed = (episode_seed, t, self.epoch) if self.resample else episode_seed * 100003 + t
         pts, cls = prepare_cloud(step["points"], step["classes"], self.num_classes, self.max_points, seed)
         rot, t0 = delta_motion(step["action"], step["pivot"])
         tool = cls == TOOL_CLASS
@@ -116,7 +129,11 @@ class FlowDataset(torch.utils.data.Dataset):
         if self.hierarchy is not None:
             if k not in self._plans:
                 plan = build_plan(pos[None], torch.tensor([len(pts)]), self.hierarchy, self.segmentation)
-                self._plans[k] = {key: _compact(v) for key, v in plan.items()}
+                plan = {key: _compact(v) for key, v in plan.items()}
+                if self.resample and len(step["points"]) > self.max_points:
+                    sample["plan"] = plan          # this epoch's draw only: nothing to keep
+                    return sample
+                self._plans[k] = plan
             sample["plan"] = self._plans[k]
         return sample
 

@@ -235,10 +235,10 @@ class Workspace:
                 if type(mod).__name__ == "MLP":
                     mod.compile(dynamic=True)
         self.optimizer = torch.optim.Adam(self.policy.parameters(), lr=cfg.train.lr)
+        cache_plans = cfg.train.cache_plans and self.policy.uses_cached_plan and not cfg.train.resample_points
         self.dataset = FlowDataset(self.demos, cfg.policy.max_points, cfg.policy.target_scale,
-                                   cfg.policy.hierarchy if cfg.train.cache_plans and self.policy.uses_cached_plan
-                                   else None,
-                                   self.policy.segmentation, episodes=range(cfg.data.num_demos))
+                                   cfg.policy.hierarchy if cache_plans else None, self.policy.segmentation,
+                                   episodes=range(cfg.data.num_demos), resample=cfg.train.resample_points)
         self.eval_seeds = evaluation_seeds(cfg)
         overlap = set(self.eval_seeds) & set(self.demos.seeds[:cfg.data.num_demos])
         if overlap:
@@ -379,6 +379,7 @@ class Workspace:
         cfg = self.cfg.train
         self.policy.train()
         gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + self.epoch)
+        self.dataset.set_epoch(self.epoch)
         order = torch.randperm(len(self.dataset), generator=gen).tolist()
         batches = [order[i:i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
         if cfg.progress:
