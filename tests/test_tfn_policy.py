@@ -187,6 +187,18 @@ def test_resampled_clouds_change_by_epoch_and_repeat_by_seed(tmp_path):
     assert not torch.equal(draws[0], draws[1])
     seen = np.unique(torch.cat(draws).numpy(), axis=0)
     assert len(seen) == len(np.unique(obs["points"], axis=0))     # (1 - 50/M)^40 < 1e-4 per point
+    # a dataset that caches plans gives each epoch's draw its own plan, the one built for it
+    hierarchy = PolicyConfig(method="toolflownet", max_points=50, neighbors1=8, neighbors2=8).hierarchy
+    planned = FlowDataset(demos, 50, 250.0, hierarchy, resample=True)
+    for epoch in (0, 1):
+        planned.set_epoch(epoch)
+        s = planned[0]
+        again = FlowDataset(demos, 50, 250.0, hierarchy, resample=True)
+        again.set_epoch(epoch)
+        assert torch.equal(s["pos"], draws[epoch])
+        assert all(torch.equal(s["plan"][key], v) for key, v in again[0]["plan"].items())
+    assert any(not torch.equal(planned[0]["plan"][key], v) for key, v in FlowDataset(
+        demos, 50, 250.0, hierarchy, resample=True)[0]["plan"].items())
     # a cloud of at most max_points is never subsampled, resample or not
     whole = FlowDataset(demos, 1000, 250.0, resample=True)
     whole.set_epoch(5)

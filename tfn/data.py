@@ -127,14 +127,14 @@ class FlowDataset(torch.utils.data.Dataset):
         if self.images:
             sample.update({key: torch.from_numpy(np.ascontiguousarray(step[key])) for key in IMAGE_KEYS})
         if self.hierarchy is not None:
-            if k not in self._plans:
+            drawn_anew = self.resample and len(step["points"]) > self.max_points
+            plan = None if drawn_anew else self._plans.get(k)
+            if plan is None:
                 plan = build_plan(pos[None], torch.tensor([len(pts)]), self.hierarchy, self.segmentation)
                 plan = {key: _compact(v) for key, v in plan.items()}
-                if self.resample and len(step["points"]) > self.max_points:
-                    sample["plan"] = plan          # this epoch's draw only: nothing to keep
-                    return sample
-                self._plans[k] = plan
-            sample["plan"] = self._plans[k]
+                if not drawn_anew:          # a draw that every epoch repeats: its plan is kept
+                    self._plans[k] = plan
+            sample["plan"] = plan
         return sample
 
 
