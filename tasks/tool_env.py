@@ -11,7 +11,10 @@ reward (`measure`), a state vector (`state_vector`) and a scripted demonstrator
 - action repeat (`action_repeat` inner steps of the simulator per env step), horizon (truncation).
 - the clipping rule, per inner step: the move is tried whole; if the tool would then intersect
   what `legal_pose` forbids, the largest legal fraction of it (bisection) is executed instead
-  (`info["collision_clipped"]`, also set when the pivot was held inside `pivot_bounds`).
+  (`info["collision_clipped"]`, also set when the pivot was held inside `pivot_bounds`). With
+  `collision: slide` the rest of the move is then tried one component at a time, each as far as
+  it is legal, so that a tool pressed against an obstacle still moves along it; `whole` (the
+  default) stops every component of a blocked move.
 - `info["action_executed"]`: the executed mean per-inner-step delta over the env step (6,), the
   label learning uses; `info["action_commanded"]`: the 6-vector asked for.
 - the observation (`tasks.observation.Observer`) and videos (`render`).
@@ -31,6 +34,7 @@ from fluidsim.transforms import apply_delta, delta_between
 from .observation import Observer
 
 BISECTION_STEPS = 10   # fraction resolution 2^-10 of one inner step's move
+COLLISION_RULES = ("whole", "slide")
 
 
 class ToolEnv(gym.Env):
@@ -58,6 +62,10 @@ class ToolEnv(gym.Env):
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
         self.pivot_lo = np.asarray(config["pivot_bounds"]["lo"], float)
         self.pivot_hi = np.asarray(config["pivot_bounds"]["hi"], float)
+        self.collision = config.get("collision", "whole")
+        if self.collision not in COLLISION_RULES:
+            raise ValueError(f"{self.task_name}: collision must be one of {list(COLLISION_RULES)}, "
+                             f"got {self.collision!r}")
         self.world = World(SimConfig.from_dict(dict(config["sim"]), where=f"{config['task']}.sim."))
         # the config as run: the simulator's every physical setting, defaults included (datasets
         # record it, so that data made under other physics is refused by name)
@@ -191,14 +199,31 @@ class ToolEnv(gym.Env):
         full = apply_delta(pose, self.pivot_local, d)
         if self.legal_pose(full):
             return full, out_of_bounds
+        lo = self._legal_fraction(pose, d)
+        moved = apply_delta(pose, self.pivot_local, lo * d) if lo > 0 else pose.copy()
+        if self.collision == "slide":
+            rest = (1.0 - lo) * d
+            for k in np.flatnonzero(rest):
+                part = np.zeros(6)
+                part[k] = rest[k]
+                f = self._legal_fraction(moved, part)
+                if f > 0:
+                    moved = apply_delta(moved, self.pivot_local, f * part)
+        return moved, True
+
+    def _legal_fraction(self, pose: np.ndarray, delta: np.ndarray) -> float:
+        """The largest fraction in [0, 1] of `delta` from the legal `pose` that `legal_pose` allows,
+        to 2^-BISECTION_STEPS (bisection: 0 when not even the smallest step is legal)."""
+        if self.legal_pose(apply_delta(pose, self.pivot_local, delta)):
+            return 1.0
         lo, hi = 0.0, 1.0      # lo is legal (the current pose), hi is not
         for _ in range(BISECTION_STEPS):
             mid = 0.5 * (lo + hi)
-            if self.legal_pose(apply_delta(pose, self.pivot_local, mid * d)):
+            if self.legal_pose(apply_delta(pose, self.pivot_local, mid * delta)):
                 lo = mid
             else:
                 hi = mid
-        return (apply_delta(pose, self.pivot_local, lo * d) if lo > 0 else pose.copy()), True
+        return lo
 
     def _observe(self) -> tuple[dict, bool]:
         pose = self.tool_pose()

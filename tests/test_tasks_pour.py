@@ -155,6 +155,30 @@ def test_move_into_the_target_is_clipped_and_cups_never_intersect():
     assert 0.0 <= gap < 1e-3
 
 
+@pytest.mark.parametrize("rule", ["whole", "slide"])
+def test_a_blocked_move_stops_whole_or_slides_along_the_target(rule):
+    """Pressed against the target's wall, a move of +x (into it) and +y (along it): `whole` stops
+    both components, `slide` executes the +y lift in full and still none of the +x."""
+    env = env_for("PourWater-3D", **{**SMALL, "horizon": 40, "scene.gap": [0.05, 0.05], "collision": rule})
+    env.reset(seed=2)
+    world = env.unwrapped.world
+    for _ in range(12):                      # into contact, as in the test above
+        env.step(np.array([0.01, 0.0, 0.0], np.float32))
+    _, _, _, _, info = env.step(np.array([0.01, 0.004, 0.0], np.float32))
+    assert info["collision_clipped"] and world.pose_is_valid(0, world.tool_pose(0))
+    assert info["action_executed"][0] < 0.001
+    lift = info["action_executed"][1]
+    if rule == "whole":
+        assert lift < 0.001
+    else:
+        assert lift == pytest.approx(0.004, abs=1e-5)    # float32 poses, 2^-10 bisection
+
+
+def test_an_unknown_collision_rule_is_refused():
+    with pytest.raises(ValueError, match="collision must be one of .*slide.*bounce"):
+        tasks.make("PourWater-3D", collision="bounce")
+
+
 def test_vectorised_contact_test_matches_the_pairwise_reference():
     """World.pose_is_valid (all box parts in one vectorised separating-axis test) gives the same
     answer as testing every wall pair with the one-pair reference `obb_overlap`, on 300 poses."""

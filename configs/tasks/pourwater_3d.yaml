@@ -16,6 +16,9 @@ pivot_bounds:                # the pivot is clipped into this box (inside the si
   lo: [-0.45, 0.0, -0.45]
   hi: [1.25, 1.45, 0.45]
 
+collision: whole             # a move into an obstacle: `whole` executes its largest legal fraction;
+                             # `slide` then each remaining component alone, as far as it is legal
+
 success_fraction: 0.75       # success: at least this fraction of the water inside the target
 
 sim:                         # fluidsim.SimConfig fields

@@ -17,6 +17,9 @@ pivot_bounds:                # the pivot is clipped into this box (inside the si
   lo: [-0.35, 0.05, -0.35]
   hi: [0.35, 0.95, 0.35]
 
+collision: whole             # a move into an obstacle: `whole` executes its largest legal fraction;
+                             # `slide` then each remaining component alone, as far as it is legal
+
 success_height: 0.1          # success: the ball's centre this far above the rest water surface ...
 success_steps: 10            # ... and inside the box's footprint for this many consecutive env steps
 
