@@ -196,26 +196,24 @@ class ToolEnv(gym.Env):
         d = delta.copy()
         if out_of_bounds:
             d[:3] = held - pivot
-        full = apply_delta(pose, self.pivot_local, d)
-        if self.legal_pose(full):
-            return full, out_of_bounds
-        lo = self._legal_fraction(pose, d)
-        moved = apply_delta(pose, self.pivot_local, lo * d) if lo > 0 else pose.copy()
+        moved, fraction = self._largest_legal_move(pose, d)
+        if fraction == 1.0:
+            return moved, out_of_bounds
         if self.collision == "slide":
-            rest = (1.0 - lo) * d
+            rest = (1.0 - fraction) * d
             for k in np.flatnonzero(rest):
                 part = np.zeros(6)
                 part[k] = rest[k]
-                f = self._legal_fraction(moved, part)
-                if f > 0:
-                    moved = apply_delta(moved, self.pivot_local, f * part)
+                moved, _ = self._largest_legal_move(moved, part)
         return moved, True
 
-    def _legal_fraction(self, pose: np.ndarray, delta: np.ndarray) -> float:
-        """The largest fraction in [0, 1] of `delta` from the legal `pose` that `legal_pose` allows,
-        to 2^-BISECTION_STEPS (bisection: 0 when not even the smallest step is legal)."""
-        if self.legal_pose(apply_delta(pose, self.pivot_local, delta)):
-            return 1.0
+    def _largest_legal_move(self, pose: np.ndarray, delta: np.ndarray) -> tuple[np.ndarray, float]:
+        """From the legal `pose`, the pose after the largest fraction in [0, 1] of `delta` that
+        `legal_pose` allows, and that fraction (bisection to 2^-BISECTION_STEPS; 0: not even the
+        smallest step is legal, and the pose is kept)."""
+        full = apply_delta(pose, self.pivot_local, delta)
+        if self.legal_pose(full):
+            return full, 1.0
         lo, hi = 0.0, 1.0      # lo is legal (the current pose), hi is not
         for _ in range(BISECTION_STEPS):
             mid = 0.5 * (lo + hi)
@@ -223,7 +221,7 @@ class ToolEnv(gym.Env):
                 lo = mid
             else:
                 hi = mid
-        return lo
+        return (apply_delta(pose, self.pivot_local, lo * delta) if lo > 0 else pose.copy()), lo
 
     def _observe(self) -> tuple[dict, bool]:
         pose = self.tool_pose()
