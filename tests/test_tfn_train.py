@@ -55,6 +55,14 @@ def test_train_then_evaluate_writes_summary(tmp_path, capsys):
     assert np.mean([r["return"] for r in again["results"]]) == pytest.approx(best["mean_return"], rel=1e-6)
     assert tfn_evaluate.main(["--checkpoint", str(run / "best.pt"), "--episodes", "1", "--video"]) == 0
     assert (run / "videos" / "episode_100000.mp4").is_file()
+    # --set changes a task option over the run's own: here the fake task's horizon (25 steps)
+    assert tfn_evaluate.main(["--checkpoint", str(run), "--episodes", "2", "--set", "horizon=3", "--json"]) == 0
+    short = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert short["task_overrides"] == {"horizon": 3} and [r["steps"] for r in short["results"]] == [3, 3]
+    assert again["task_overrides"] == {} and {r["steps"] for r in again["results"]} == {25}
+    with pytest.raises(SystemExit) as exc:
+        tfn_evaluate.main(["--checkpoint", str(run), "--set", "horizon"])
+    assert exc.value.code == 2 and "key=value" in capsys.readouterr().err
 
 
 def interrupt_after_epoch(monkeypatch, epoch: int):

@@ -1,9 +1,12 @@
 """Evaluate a checkpoint by closed-loop rollouts.
 
-    python -m tfn.evaluate --checkpoint PATH [--episodes N] [--seed S] [--video] [--json]
+    python -m tfn.evaluate --checkpoint PATH [--episodes N] [--seed S] [--set KEY=VALUE ...] [--video] [--json]
 
 PATH is a checkpoint file or a run directory (its best.pt). Episodes use seeds S .. S + N - 1
-(default: the run's held-out evaluation seeds). `--video` writes one MP4 per episode to videos/
+(default: the run's held-out evaluation seeds). The env is the run's own (its
+`data.task_overrides`); each `--set KEY=VALUE` (YAML value, dotted keys) changes one task option
+on top of those, e.g. `--set collision=slide`, to ask how the same weights fare under another
+rule; the task refuses keys it does not have. `--video` writes one MP4 per episode to videos/
 next to the checkpoint (tasks.video.write_video: a GIF where ffmpeg cannot write the MP4), each
 frame drawn as the demonstrator's videos are (the task's video camera and style: for the tasks,
 liquid water in glass containers), overlaid with the cloud the policy saw, its predicted flow and
@@ -19,6 +22,7 @@ import json
 import os
 import sys
 
+from fluidsim.configtools import expand_dotted, merge, parse_overrides
 from tasks.video import CaptionRecorder, write_video
 
 from .checkpoint import load_policy, load_raw
@@ -31,14 +35,16 @@ DEFAULT_VIDEO_FPS = 10.0   # frames per second of a video when the env's metadat
 
 
 def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None = None,
-             video: bool = False, progress: bool = True) -> dict:
+             video: bool = False, progress: bool = True, task_overrides: dict | None = None) -> dict:
     """Roll the checkpoint's policy out for `episodes` seeds from `seed` (defaults: the run's eval
-    settings); -> the summary dict that `--json` prints. `progress` is accepted for callers that
-    pass it; evaluation prints no progress bar."""
+    settings), in the run's env with `task_overrides` (nested task options) merged over the run's
+    own; -> the summary dict that `--json` prints, whose `task_overrides` are those the env was
+    made with. `progress` is accepted for callers that pass it; evaluation prints no progress bar."""
     payload = load_raw(checkpoint_path)
     cfg = config_from_dict(payload["config"])
+    overrides = merge(expand_dotted(cfg.data.task_overrides or {}), task_overrides or {}, strict=False)
     extra = {"render_mode": "rgb_array"} if video else {}
-    env = make_env(cfg.eval.env_factory, payload["task"], cfg.data.task_overrides, **extra)
+    env = make_env(cfg.eval.env_factory, payload["task"], overrides, **extra)
     if video:
         env = CaptionRecorder(env)
     info = env.unwrapped.spec_info
@@ -64,7 +70,8 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
             videos.append(write_video(path, frames, fps, captions=env.captions))
     env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload["method"],
-            "protocol": cfg.protocol, "success_rate": success_rate(results), "episodes": len(results),
+            "protocol": cfg.protocol, "task_overrides": overrides,
+            "success_rate": success_rate(results), "episodes": len(results),
             "seeds": [seeds[0], seeds[-1]] if seeds else [], "results": results, **policy.precision.as_dict(),
             **({"videos": videos} if video else {})}
 
@@ -92,12 +99,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", required=True)
     parser.add_argument("--episodes", type=int, default=None)
     parser.add_argument("--seed", type=int, default=None, help="first evaluation seed")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a task option over the run's own, YAML value (e.g. collision=slide); repeatable")
     parser.add_argument("--video", action="store_true")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     tune_malloc()
     try:
-        out = evaluate(args.checkpoint, args.episodes, args.seed, args.video)
+        out = evaluate(args.checkpoint, args.episodes, args.seed, args.video,
+                       task_overrides=parse_overrides(args.set))
     except (FileNotFoundError, ValueError) as e:
         parser.exit(2, f"error: {e}\n")
     if args.json:
