@@ -130,3 +130,28 @@ def test_seeds_are_matched_by_the_precision_they_resolved(tmp_path, capsys):
     with pytest.raises(SystemExit):
         table.main([str(tmp_path)])
     assert "differ in ['policy.precision']" in capsys.readouterr().err
+
+
+def test_a_full_rows_average_has_the_standard_error_of_a_mean_of_independent_cells(tmp_path, capsys):
+    """Four tasks of two seeds each: the average carries sqrt(sum of the cells' squared standard
+    errors) / 4; a row missing a seed somewhere (one cell without a standard error) shows none."""
+    pairs = {"ScoopBall-4D": (0.2, 0.6), "ScoopBall-6D": (0.0, 0.2), "PourWater-3D": (0.6, 0.8), "PourWater-6D": (0.4, 0.4)}
+    for task, successes in pairs.items():
+        for seed, s in enumerate(successes):
+            d = tmp_path / f"{task.lower()}_toolflownet_cpu" / f"seed_{seed}"
+            d.mkdir(parents=True)
+            (d / "summary.json").write_text(json.dumps(_summary(task, str(d), "toolflownet", seed, [s], demo=1.0)))
+        d = tmp_path / f"{task.lower()}_directvector_cpu" / "seed_0"
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text(json.dumps(_summary(task, str(d), "directvector", 0, [0.1], demo=1.0)))
+    assert table.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    md = (tmp_path / "out" / "table.md").read_text().splitlines()
+    tfn_row = next(line for line in md if line.startswith("| toolflownet"))
+    ses = [np.std(p, ddof=1) / math.sqrt(2) for p in pairs.values()]        # 0.2, 0.1, 0.1, 0
+    expected = math.sqrt(sum(e * e for e in ses)) / 4
+    mean = np.mean([np.mean(p) for p in pairs.values()])
+    assert tfn_row.endswith(f"| {mean:.3f} ± {expected:.3f} |") and expected == pytest.approx(0.0612, abs=1e-4)
+    dv_row = next(line for line in md if line.startswith("| directvector"))
+    assert dv_row.endswith("| 0.100 |")
+    over_epochs = [line for line in md if line.startswith("| toolflownet")][1]
+    assert "±" not in over_epochs.split("|")[-2]

@@ -12,8 +12,9 @@ and evaluation seeds): mixing two is refused. Each cell holds the paper's statis
 Writes, in the paper's layout (rows are methods in Table 1's order, columns ScoopBall-4D,
 ScoopBall-6D, PourWater-3D, PourWater-6D and the average over the four):
 - `<name>.md`: per protocol, the best-epoch table and the table of the mean over epochs; every
-  cell shows its seeds and episodes; a cell not run is "-", and the average of a row that lacks a
-  task says over how many tasks it is;
+  cell shows its seeds and episodes; a cell not run is "-", the average of a row that lacks a
+  task says over how many tasks it is, and that of a row whose four cells have standard errors
+  shows its own (the cells' in quadrature, over four), so two rows' averages can be compared;
 - `<name>.json`: a list of cells with `task`, `method`, `protocol`, `seeds`, `episodes`,
   `normalized_success`, `stderr`, `mean_over_epochs`, `precision`, `cpus` and the rest of the
   statistic;
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import sys
@@ -169,18 +171,24 @@ def _table(cells: list[dict], value: str, spread: str | None) -> list[str]:
     tasks, by = _columns(cells), {(c["method"], c["task"]): c for c in cells}
     lines = ["| method | row | " + " | ".join(tasks) + " | average |", "|---" * (len(tasks) + 3) + "|"]
     for row in _rows(cells):
-        values, shown = [], []
+        values, errors, shown = [], [], []
         for task in tasks:
             c = by.get((row, task))
             if c is None or c[value] is None:
                 shown.append("-")
                 continue
             values.append(c[value])
+            errors.append(c[spread] if spread else None)
             n = len(c["seeds"])
             err = f" ± {c[spread]:.3f}" if spread and c[spread] is not None else ""
             shown.append(f"{c[value]:.3f}{err} ({n} seed{'s' * (n != 1)}, {c['episodes']} ep.)")
-        average = "-" if not values else f"{np.mean(values):.3f}" + (
-            "" if len(values) == len(TASKS) else f" ({len(values)} of {len(TASKS)} tasks)")
+        average = "-" if not values else f"{np.mean(values):.3f}"
+        if len(values) != len(TASKS):
+            average += f" ({len(values)} of {len(TASKS)} tasks)"
+        elif spread and None not in errors:
+            # the cells are separate training runs, so their errors are independent: the mean of
+            # four has the standard error sqrt(sum of squares) / 4
+            average += f" ± {math.sqrt(sum(e * e for e in errors)) / len(errors):.3f}"
         lines.append(f"| {row} | {ROWS.get(row, row)} | " + " | ".join(shown) + f" | {average} |")
     return lines
 
