@@ -155,3 +155,20 @@ def test_a_full_rows_average_has_the_standard_error_of_a_mean_of_independent_cel
     assert dv_row.endswith("| 0.100 |")
     over_epochs = [line for line in md if line.startswith("| toolflownet")][1]
     assert "±" not in over_epochs.split("|")[-2]
+
+
+def test_a_key_added_after_a_run_counts_at_its_default(tmp_path, capsys):
+    """A seed whose config predates an option (no `train.resample_points`) and one that records it
+    at its default are one recipe; one that records it switched on is another."""
+    for seed, extra in ((0, ""), (1, "  resample_points: false\n")):
+        d = tmp_path / "pour3d_toolflownet_cpu" / f"seed_{seed}"
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text(json.dumps(_summary("PourWater-3D", str(d), "toolflownet", seed, [0.5])))
+        (d / "config.yaml").write_text(f"run_dir: {d}\ntrain:\n  seed: {seed}\n{extra}")
+    (cell,) = table.table_cells(table.find_runs(str(tmp_path)))
+    assert cell["seeds"] == [0, 1]
+    (tmp_path / "pour3d_toolflownet_cpu" / "seed_1" / "config.yaml").write_text(
+        "train:\n  seed: 1\n  resample_points: true\n")
+    with pytest.raises(SystemExit):
+        table.main([str(tmp_path)])
+    assert "differ in ['train.resample_points']" in capsys.readouterr().err

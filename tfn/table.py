@@ -5,7 +5,7 @@ or one summary file. Summaries are grouped into a cell by (task, row, protocol).
 config's method with its variant: a run directory named `<task>_<method>-<variant>_<protocol>`
 (or its `seed_<k>` subfolders) is the row `<method>-<variant>`, as the shipped configs name them;
 otherwise the summary's method. A cell's runs must come from one recipe (same config but for the
-seed, with the precision each run resolved; for bare summaries, the same epochs, demonstrations
+seed, with the precision each run resolved, a key a run's config lacks counting at its default; for bare summaries, the same epochs, demonstrations
 and evaluation seeds): mixing two is refused. Each cell holds the paper's statistic over its seeds
 (tfn.stats), its precision and the CPUs its runs trained on.
 
@@ -33,7 +33,7 @@ import sys
 import numpy as np
 import yaml
 
-from .config import EXECUTION_KEYS
+from .config import EXECUTION_KEYS, Config, config_to_dict
 from .stats import protocol_statistic
 
 _SEED_DIR = re.compile(r"^seed_\d+$")
@@ -93,6 +93,9 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+_DEFAULTS = _flat(config_to_dict(Config()))          # every config key at its default
+
+
 def _recipe(summary: dict, folder: str | None) -> dict:
     """What must be equal across the seeds of a cell: the run's config but for its seed and folder
     (config.yaml beside the summary), else what the summary records of it. The precision is the
@@ -104,7 +107,9 @@ def _recipe(summary: dict, folder: str | None) -> dict:
         with open(path) as f:
             config = yaml.safe_load(f)
         if isinstance(config, dict):
-            recipe = {k: v for k, v in _flat(config).items() if k not in NOT_RECIPE}
+            # a key the run's config lacks is an option added after the run, at its default:
+            # options are added with defaults that keep the former behaviour
+            recipe = {k: v for k, v in {**_DEFAULTS, **_flat(config)}.items() if k not in NOT_RECIPE}
     if summary.get("precision") is not None:
         recipe["policy.precision"] = summary["precision"]
     return recipe
