@@ -1,13 +1,14 @@
 """The paper's Table 1 from run directories: `python -m tfn.table PATH [PATH ...] [--out DIR] [--name table]`.
 
-Each PATH is a folder (every per-seed summary.json below it: tfn.train's, with its evaluations)
-or one summary file. Summaries are grouped into a cell by (task, row, protocol). The row is the
-config's method with its variant: a run directory named `<task>_<method>-<variant>_<protocol>`
-(or its `seed_<k>` subfolders) is the row `<method>-<variant>`, as the shipped configs name them;
+Each PATH is a folder (every per-seed summary.json below it: tfn.train's, with its evaluations) or
+one summary file. Summaries are grouped into a cell by (task, row, protocol). The row is the
+config's method with its variant: a run directory named `<task>_<method>-<variant>_<protocol>` (or
+its `seed_<k>` subfolders) is the row `<method>-<variant>`, as the shipped configs name them;
 otherwise the summary's method. A cell's runs must come from one recipe (same config but for the
-seed, with the precision each run resolved, a key a run's config lacks counting at its default; for bare summaries, the same epochs, demonstrations
-and evaluation seeds): mixing two is refused. Each cell holds the paper's statistic over its seeds
-(tfn.stats), its precision and the CPUs its runs trained on.
+seed, with the precision each run resolved, a key a run's config lacks counting at its default; for
+bare summaries, the same epochs, demonstrations and evaluation seeds): mixing two is refused. Each
+cell holds the paper's statistic over its seeds (tfn.stats), its precision and the CPUs its runs
+trained on.
 
 Writes, in the paper's layout (rows are methods in Table 1's order, columns ScoopBall-4D,
 ScoopBall-6D, PourWater-3D, PourWater-6D and the average over the four):
