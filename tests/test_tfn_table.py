@@ -172,3 +172,14 @@ def test_a_key_added_after_a_run_counts_at_its_default(tmp_path, capsys):
     with pytest.raises(SystemExit):
         table.main([str(tmp_path)])
     assert "differ in ['train.resample_points']" in capsys.readouterr().err
+
+
+def test_a_row_with_no_normalizable_cell_averages_to_a_dash(tmp_path, capsys):
+    """A demonstrator that never succeeds leaves nothing to normalize by: the cell and the row's
+    average are '-', with no task count invented beside it."""
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(_summary("PourWater-3D", "/elsewhere/a", "toolflownet", 0, [0.5], demo=0.0)))
+    assert table.main([str(path), "--out", str(tmp_path / "out")]) == 0
+    rows = [line for line in (tmp_path / "out" / "table.md").read_text().splitlines()
+            if line.startswith("| toolflownet")]
+    assert rows and all(row.endswith("| - | - | - | - | - |") for row in rows)

@@ -188,13 +188,16 @@ def _table(cells: list[dict], value: str, spread: str | None) -> list[str]:
             n = len(c["seeds"])
             err = f" ± {c[spread]:.3f}" if spread and c[spread] is not None else ""
             shown.append(f"{c[value]:.3f}{err} ({n} seed{'s' * (n != 1)}, {c['episodes']} ep.)")
-        average = "-" if not values else f"{np.mean(values):.3f}"
-        if len(values) != len(TASKS):
-            average += f" ({len(values)} of {len(TASKS)} tasks)"
+        if not values:
+            average = "-"
+        elif len(values) != len(TASKS):
+            average = f"{np.mean(values):.3f} ({len(values)} of {len(TASKS)} tasks)"
         elif spread and None not in errors:
             # the cells are separate training runs, so their errors are independent: the mean of
             # four has the standard error sqrt(sum of squares) / 4
-            average += f" ± {math.sqrt(sum(e * e for e in errors)) / len(errors):.3f}"
+            average = f"{np.mean(values):.3f} ± {math.sqrt(sum(e * e for e in errors)) / len(errors):.3f}"
+        else:
+            average = f"{np.mean(values):.3f}"
         lines.append(f"| {row} | {ROWS.get(row, row)} | " + " | ".join(shown) + f" | {average} |")
     return lines
 
