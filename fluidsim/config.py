@@ -67,6 +67,13 @@ class SimConfig:
     """Optional cohesion spring rate (1/s^2) pulling neighbours toward the rest spacing; 0 disables."""
     unilateral_density: bool = True
     """Clamp the density constraint to C >= 0 (only push apart): no clumping at free surfaces."""
+    warm_start: float = 0.0
+    """Fraction beta in [0, 1] of each particle's density multiplier, summed over the last
+    substep's iterations, that the next substep applies before its own (`PBFSolver.
+    apply_warm_start`); 0 is plain PBF, where every substep rebuilds the pressure from the
+    compression. 0.5 with overrelaxation 1.0 cuts the motion of water at rest by about a third
+    at the same density and dam break; above ~0.6 the water overshoots and jitters more
+    (docs/validation/README.md)."""
     collision_distance_factor: float = 0.5
     """Particles are kept this many spacings away from solid surfaces."""
     friction_rate: float = 0.0
@@ -131,6 +138,8 @@ class SimConfig:
                 raise ValueError(f"SimConfig.{name} must be a non-negative finite number, got {value!r}")
         if not (isinstance(self.overrelaxation, (int, float)) and 0.0 < self.overrelaxation < 2.0):
             raise ValueError(f"SimConfig.overrelaxation must lie in (0, 2), got {self.overrelaxation!r}")
+        if not (isinstance(self.warm_start, (int, float)) and 0.0 <= self.warm_start <= 1.0):
+            raise ValueError(f"SimConfig.warm_start must lie in [0, 1], got {self.warm_start!r}")
         if not (0.0 <= self.restitution <= 1.0):
             raise ValueError(f"SimConfig.restitution must lie in [0, 1], got {self.restitution!r}")
         if self.arch not in ("cpu", "cuda", "gpu", "vulkan", "metal"):
@@ -157,12 +166,18 @@ class SimConfig:
     EXECUTION_ONLY = ("arch", "serial_max_particles")
     """Fields that choose where and how the kernels run, not what they compute."""
 
+    OPTIONAL_PHYSICS = {"warm_start": 0.0}
+    """Solver options added after datasets began to record every field, each with the value at
+    which the solver computes what it did before the option existed."""
+
     def physics_dict(self) -> dict:
         """Every field but EXECUTION_ONLY, tuples as lists (JSON): what a dataset records of the
         simulator it was made with, so that one made with other physics (another default, too) is
-        told apart."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-                for f in fields(self) if f.name not in self.EXECUTION_ONLY}
+        told apart. An OPTIONAL_PHYSICS field at its former value is left out, so a dataset made
+        before the option existed still matches a simulator that leaves it off."""
+        values = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in self.EXECUTION_ONLY}
+        return {name: list(v) if isinstance(v, tuple) else v for name, v in values.items()
+                if not (name in self.OPTIONAL_PHYSICS and v == self.OPTIONAL_PHYSICS[name])}
 
     # --- derived quantities -------------------------------------------------------------------
     @property

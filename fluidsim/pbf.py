@@ -4,6 +4,8 @@ One substep (`PBFSolver.substep`), stage by stage:
 
 1. `apply_forces_and_predict`: v += dt g, x* = x + dt v, collision response at x*.
 2. `find_neighbours`: each particle's list of neighbours within h at x* (`fluidsim.neighbors`).
+   With SimConfig.warm_start, `apply_warm_start` then moves x* by a fraction of the last
+   substep's accumulated density multipliers (not in Macklin and Mueller).
 3. `iterations` times (`solver_iteration`): `calculate_lambda`, then `apply_delta_p_and_collide`
    (delta p with the s_corr tensile-instability term, collision response, x* += delta p).
 4. `update_velocity_and_position` (tool friction, v = (x* - x) / dt, x = x*), in the last
@@ -79,6 +81,7 @@ class PBFSolver:
         self.v = ti.Vector.field(3, ti.f32, shape=slots)
         self.v_new = ti.Vector.field(3, ti.f32, shape=n_max)
         self.lam = ti.field(ti.f32, shape=slots)
+        self.lam_total = ti.field(ti.f32, shape=slots)          # accumulated multiplier (warm_start)
         self.density = ti.field(ti.f32, shape=n_max)           # number density, last iteration
         self.omega = ti.Vector.field(3, ti.f32, shape=slots)
         self.omega_norm = ti.field(ti.f32, shape=slots)        # |omega|, gathered by the confinement
@@ -95,17 +98,18 @@ class PBFSolver:
         # The kernels of every substep, through the short launch path on the CPU (fluidsim.launch).
         cpu = initialized_arch() == "cpu"
         self._predict_and_find_neighbours = FastKernel(self.predict_and_find_neighbours, cpu)
+        self._apply_warm_start = FastKernel(self.apply_warm_start, cpu)
         self._solver_iteration = FastKernel(self.solver_iteration, cpu)
         self._vorticity_and_xsph_viscosity = FastKernel(self.vorticity_and_xsph_viscosity, cpu)
         self._sort_particles = FastKernel(self.sort_particles, cpu)
         # One attribute for `substep`: every attribute read on a data-oriented object goes through
         # Taichi's __getattribute__, a Python call per read.
-        self._substep_kernels = (self._predict_and_find_neighbours, self._solver_iteration,
-                                 self._vorticity_and_xsph_viscosity)
+        self._substep_kernels = (self._predict_and_find_neighbours, self._apply_warm_start,
+                                 self._solver_iteration, self._vorticity_and_xsph_viscosity)
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
-                 "boundary_scale", "overrelaxation")
+                 "boundary_scale", "overrelaxation", "warm_start")
     """The runtime constants in `self.k` (0-d f32 fields), in the order `_write_constants` takes."""
 
     @ti.kernel
@@ -131,7 +135,7 @@ class PBFSolver:
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
                       spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale,
-                      overrelaxation=cfg.overrelaxation)
+                      overrelaxation=cfg.overrelaxation, warm_start=cfg.warm_start)
         assert set(values) == set(self.CONSTANTS)
         self._write_constants(np.array([values[name] for name in self.CONSTANTS], np.float32), self._far)
 
@@ -177,6 +181,8 @@ class PBFSolver:
         rho0 = self.k["rest_density"][None]
         eps = self.k["epsilon"][None]
         unilateral = self.k["unilateral"][None]
+        omega = self.k["overrelaxation"][None]
+        accumulate = self.k["warm_start"][None] > 0.0
         ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[src, i]
@@ -197,7 +203,10 @@ class PBFSolver:
             if unilateral > 0.5:
                 c = ti.max(c, 0.0)
             self.density[i] = rho
-            self.lam[i] = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
+            d_lam = -c * rho0 * rho0 / (sum_sq + dot(grad_i, grad_i) + eps * rho0 * rho0)
+            if accumulate:  # warm start: the multiplier as applied, summed over the substep
+                self.lam_total[i] += omega * d_lam
+            self.lam[i] = d_lam
 
     @ti.func
     def apply_delta_p_and_collide(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32,
@@ -235,6 +244,36 @@ class PBFSolver:
             self.pred[1 - src, i] = p
             if last:
                 self.update_velocity_and_position(i, p, dt)
+
+    @ti.kernel
+    def apply_warm_start(self, n: ti.i32, serial: ti.template()):
+        """Warm start: x*_i += 1/rho0 sum_j (L_i + L_j) grad W_ij (+ the ghosts' term and the ball's
+        reaction) with L = beta x the multipliers the last substep accumulated (lam_total: its
+        iterations' over-relaxed lambdas, the pressure that held the water up), from pred row 0
+        into row 1, with collision response. lam_total then holds L for this substep's iterations
+        to add to, so they correct only what changed since."""
+        h, h2, c6, cs = self.kernel_constants()
+        beta = self.k["warm_start"][None]
+        inv_rho0 = 1.0 / self.k["rest_density"][None]
+        ti.loop_config(serialize=serial)
+        for i in range(n):
+            self.lam[i] = beta * self.lam_total[i]
+        ti.loop_config(serialize=serial)
+        for i in range(n):
+            pi = self.pred[0, i]
+            lam_i = self.lam[i]
+            dp = vec3(0.0, 0.0, 0.0)
+            for s in range(self.grid.length(i)):
+                j = self.grid.ids[i, s]
+                w, g = self.kernel_pair(pi - self.pred[0, j], h, h2, c6, cs)
+                dp += (lam_i + self.lam[j]) * g
+            rho_b, grad_b, grad_ball = self.boundary.density(i, pi)
+            dp += lam_i * grad_b
+            if self.ball.active[None]:
+                self.ball.push[i] += (lam_i * inv_rho0) * grad_ball
+            step = dp * inv_rho0
+            self.pred[1, i] = self.boundary.project(i, pi + step, False, length(step))
+            self.lam_total[i] = lam_i
 
     @ti.func
     def update_velocity_and_position(self, i, p, dt):
@@ -356,11 +395,13 @@ class PBFSolver:
             self.pred[1, t] = self.x[j]
             self.v_new[t] = self.v[j]
             self.order_scratch[t] = self.order[j]
+            self.lam[t] = self.lam_total[j]
         ti.loop_config(serialize=self.serial_short)
         for t in range(n):
             self.x[t] = self.pred[1, t]
             self.v[t] = self.v_new[t]
             self.order[t] = self.order_scratch[t]
+            self.lam_total[t] = self.lam[t]
 
     @ti.kernel
     def write_particles(self, start: ti.i32, pos: ti.types.ndarray(dtype=ti.f32, ndim=2),
@@ -372,6 +413,7 @@ class PBFSolver:
             self.x[i] = vec3(pos[m, 0], pos[m, 1], pos[m, 2])
             self.v[i] = vec3(vel[m, 0], vel[m, 1], vel[m, 2])
             self.order[i] = i
+            self.lam_total[i] = 0.0
 
     def sort_storage(self, n: int) -> None:
         """Put the first n particles' state in the cell order of the last neighbour build
@@ -381,9 +423,9 @@ class PBFSolver:
     def substep(self, n: int, cfg: SimConfig) -> None:
         """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set).
 
-        Macklin and Mueller 2013, Algorithm 1, in three kernel launches:
+        Macklin and Mueller 2013, Algorithm 1, in three kernel launches (four with warm start):
         `predict_and_find_neighbours` (apply forces and predict position, with collision response;
-        find neighbours), `solver_iteration` cfg.iterations times (calculate lambda; calculate
+        find neighbours), with SimConfig.warm_start `apply_warm_start`, `solver_iteration` cfg.iterations times (calculate lambda; calculate
         delta p with s_corr, collision response, update x*; in the last one also update velocity and
         position), `vorticity_and_xsph_viscosity` (vorticity confinement and XSPH viscosity).
         Where ours differs: solids are ghost fluid in the density (`fluidsim.boundary`); friction
@@ -393,10 +435,14 @@ class PBFSolver:
         and 1) from one iteration to the next.
         """
         dt = cfg.substep_dt
-        predict_and_find_neighbours, solver_iteration, vorticity_and_xsph_viscosity = self._substep_kernels
+        (predict_and_find_neighbours, apply_warm_start, solver_iteration,
+         vorticity_and_xsph_viscosity) = self._substep_kernels
         serial = self.serial_short and n <= cfg.serial_max_particles
         predict_and_find_neighbours(n, dt, *cfg.gravity, cfg.kernel_radius, serial)
         src = 0
+        if cfg.warm_start > 0:
+            apply_warm_start(n, serial)
+            src = 1
         for it in range(cfg.iterations):
             solver_iteration(n, src, int(it == cfg.iterations - 1), dt, cfg.scorr_n, serial)
             src = 1 - src

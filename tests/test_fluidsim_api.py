@@ -30,7 +30,7 @@ def test_derived_constants_follow_the_spacing():
 
 @pytest.mark.parametrize("bad", [{"spacing": 0.0}, {"spacing": -1.0}, {"iterations": 0},
                                  {"dt": float("nan")}, {"friction_rate": -1.0}, {"arch": "tpu"},
-                                 {"scorr_n": 16}])
+                                 {"scorr_n": 16}, {"warm_start": 1.5}, {"warm_start": -0.1}])
 def test_config_rejects_bad_values_by_name(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         SimConfig(**bad)

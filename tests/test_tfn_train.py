@@ -357,3 +357,23 @@ def test_dataset_simulated_with_other_physics_is_refused():
 
     with pytest.raises(ValueError, match=r"sim.overrelaxation.*records no value for \d+ of them"):
         tfn_train._check_same_env({"sim": sim}, OverridesOnly(), "data/x")
+
+
+def test_a_solver_option_left_off_matches_datasets_made_before_it():
+    """SimConfig.OPTIONAL_PHYSICS options (warm_start) are left out of the record at the value
+    that computes what the solver did before they existed, so a dataset recorded without them
+    matches an env that leaves them off; one that turns an option on records it and is told apart
+    from such a dataset by name."""
+    from fluidsim import SimConfig
+
+    off, on = SimConfig().physics_dict(), SimConfig(warm_start=0.5).physics_dict()
+    assert "warm_start" not in off and on["warm_start"] == 0.5
+    assert {k: v for k, v in on.items() if k != "warm_start"} == off
+
+    class Before:
+        manifest = {"task_config": {"sim": off}}
+
+    tfn_train._check_same_env({"sim": dict(off)}, Before(), "data/x")
+    with pytest.raises(ValueError, match=r"other simulator physics \(sim.warm_start\) than the evaluation env uses; "
+                                         r"regenerate"):
+        tfn_train._check_same_env({"sim": on}, Before(), "data/x")

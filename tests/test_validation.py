@@ -116,6 +116,30 @@ def test_water_comes_to_rest_within_2_s(water_at_rest):
     assert r["rest_time_s"] is not None and r["rest_time_s"] <= 2.0, (r["max_speed_at_settle"], r["max_speed_end"])
 
 
+WARM_START = dict(warm_start=0.5, overrelaxation=1.0)
+"""The warm start the validation study measured (docs/validation/README.md)."""
+
+
+def test_warm_start_quiets_the_rest_motion_and_keeps_the_dam_break(water_at_rest, slab):
+    """SimConfig.warm_start carries half of each substep's density multipliers (the pressure) into
+    the next, so its iterations correct only what changed: against the defaults (measured over the
+    0.5 s watched: speed 99th percentile 0.061 against 0.114 m/s, interior density spread 0.62%
+    against 1.17%, mean density error 0.41% against 0.48%) the water at rest moves less, held to
+    below 0.75 x the defaults' figures with the density goal kept; the dam-break front is unchanged
+    (measured 11.9% / 5.2% against 11.5% / 5.1%), held to within 1.5 points of the defaults'."""
+    warm = tank.hydrostatics(fill=0.2, settle=2.0, watch=0.5, overrides=WARM_START)
+    plain = water_at_rest
+    assert warm["particles_kept"]
+    assert warm["speed_percentiles"]["p99"] < 0.75 * plain["speed_percentiles"]["p99"], \
+        (warm["speed_percentiles"], plain["speed_percentiles"])
+    assert warm["density_spread"] < 0.75 * plain["density_spread"], (warm["density_spread"], plain["density_spread"])
+    assert warm["density_err"] <= 0.005, warm["density_mean"]
+    front = dambreak.run(overrides=WARM_START)["martin_moyce_1952"]
+    today = slab["martin_moyce_1952"]
+    assert abs(front["max_rel_err"] - today["max_rel_err"]) < 0.015, (front["rel_err"], today["rel_err"])
+    assert abs(front["mean_rel_err"] - today["mean_rel_err"]) < 0.015, (front["rel_err"], today["rel_err"])
+
+
 def test_a_tool_tank_slides_like_the_world_box(slab):
     """The same dam break in a BoxContainer tool tank at the default free slip (SimConfig
     friction_rate 0) runs like the world box's frictionless ghost walls: the front at T ~ 3 within

@@ -69,6 +69,8 @@ def _check_same_env(env_config, demos, path: str) -> None:
     budget, water source), or in a simulator with other physics than its demonstrations had (a
     changed SimConfig default too), fails for a reason nobody sees: refuse, naming the differing
     keys."""
+    from fluidsim import SimConfig   # here: an env exists by now, so the simulator is imported already
+
     made_config = (getattr(demos, "manifest", None) or {}).get("task_config", {})
     if not isinstance(env_config, dict):
         return
@@ -81,7 +83,7 @@ def _check_same_env(env_config, demos, path: str) -> None:
         differ = sorted(f"{section}.{k}" for k in set(made) | set(now)
                         if k not in ignored and made.get(k) != now.get(k))
         if differ:
-            unrecorded = sorted(set(now) - set(made))
+            unrecorded = sorted(set(now) - set(made) - set(SimConfig.OPTIONAL_PHYSICS))
             why = (f"; it records no value for {len(unrecorded)} of them: a dataset made before datasets "
                    "recorded every simulator setting" if unrecorded and section == "sim" else "")
             raise ValueError(f"{path}: the demonstrations were recorded with other {what} "
