@@ -257,7 +257,9 @@ class PBFSolver:
         inv_rho0 = 1.0 / self.k["rest_density"][None]
         ti.loop_config(serialize=serial)
         for i in range(n):
-            self.lam[i] = beta * self.lam_total[i]
+            carried = beta * self.lam_total[i]
+            self.lam[i] = carried
+            self.lam_total[i] = carried
         ti.loop_config(serialize=serial)
         for i in range(n):
             pi = self.pred[0, i]
@@ -273,7 +275,6 @@ class PBFSolver:
                 self.ball.push[i] += (lam_i * inv_rho0) * grad_ball
             step = dp * inv_rho0
             self.pred[1, i] = self.boundary.project(i, pi + step, False, length(step))
-            self.lam_total[i] = lam_i
 
     @ti.func
     def update_velocity_and_position(self, i, p, dt):
