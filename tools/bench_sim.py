@@ -4,6 +4,10 @@ Reports particle-substeps per second, seconds per env step (8 inner steps), the 
 env step (the scene with ~100 particles: launches; it runs its loops on one thread, see
 SimConfig.serial_max_particles), the Taichi thread count used, the time of a new world's first step in a fresh process (cold: empty Taichi cache;
 warm: cache filled) and a per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
+
+`--set KEY=VALUE` (repeatable) times a SimConfig with those overrides against the defaults in the
+same run, the two scenes built in turn at each size, and reports the ratio of their times: the
+same-run comparison a solver option's cost needs on a noisy machine.
 """
 from __future__ import annotations
 
@@ -28,6 +32,27 @@ _FIRST_STEP_SNIPPET = (
 def add_arguments(parser) -> None:
     parser.add_argument("--steps", type=int, default=12, help="env steps timed per size (in blocks of 2)")
     parser.add_argument("--no-compile", action="store_true", help="skip the cold/warm first-step runs")
+    parser.add_argument("--set", dest="overrides", action="append", type=sim_override, default=[],
+                        metavar="KEY=VALUE",
+                        help="a SimConfig override timed against the defaults in the same run (repeatable)")
+
+
+def sim_override(item: str) -> tuple[str, object]:
+    """"warm_start=0.5" -> ("warm_start", 0.5), the value read as YAML and checked against SimConfig:
+    an unknown key or a bad value is refused, with SimConfig's reason, before anything is timed."""
+    import argparse
+
+    from fluidsim import SimConfig
+    from fluidsim.configtools import ConfigError, parse_overrides
+
+    try:
+        ((key, value),) = parse_overrides([item]).items()
+        if isinstance(value, dict):
+            raise ConfigError(f"{key!r} is not a SimConfig field (a dotted key names a nested section)")
+        SimConfig().replace(**{key: value})
+    except (ConfigError, TypeError, ValueError) as err:
+        raise argparse.ArgumentTypeError(f"{item!r}: {err}") from None
+    return key, value
 
 
 def moving_container_scene(world, n_target: int):
@@ -69,6 +94,13 @@ def time_env_steps(world, cup_index, cup, env_steps: int, inner_steps: int = 8) 
                 world.step()
         blocks.append((time.perf_counter() - t) / 2)
     return float(np.min(blocks)), float(np.median(blocks))
+
+
+def time_scene(world, n_target: int, env_steps: int) -> tuple[int, float, float]:
+    """The moving cup of about n_target particles built in `world` and timed: (particles, best,
+    median seconds per env step)."""
+    i, n, cup = moving_container_scene(world, n_target)
+    return (n, *time_env_steps(world, i, cup, env_steps))
 
 
 _PROFILE_SNIPPET = """
@@ -124,25 +156,43 @@ def first_step_seconds(cache_dir: str) -> float:
 
 
 def run(args) -> dict:
-    from fluidsim import World
+    from fluidsim import SimConfig, World
     from fluidsim.backend import cpu_threads
 
+    overrides = dict(getattr(args, "overrides", []))
     world = World()
+    # Same capacity, so both Worlds share one solver's fields: each builds its scene in turn.
+    changed = World(SimConfig().replace(**overrides)) if overrides else None
     results: dict = {}
     steps = 4 if args.quick else args.steps
     print(f"{'particles':>9} {'s/env step (best)':>18} {'(median)':>9} {'particle-substeps/s':>20}")
     for target in SIZES:
-        i, n, cup = moving_container_scene(world, target)
-        sec, median = time_env_steps(world, i, cup, steps)
+        k = f"{target // 1000}k"
+        if changed is None:
+            n, sec, median = time_scene(world, target, steps)
+        else:   # A B B A: a drift of the machine's speed falls on both alike
+            runs: tuple[list, list] = ([], [])
+            for which in (0, 1, 1, 0):
+                runs[which].append(time_scene((world, changed)[which], target, max(2, steps // 2)))
+            (n, sec, median), (n_changed, sec_changed, median_changed) = (
+                (r[0][0], min(t[1] for t in r), float(np.mean([t[2] for t in r]))) for r in runs)
         rate = n * 8 * world.cfg.substeps / sec
         print(f"{n:9d} {sec:18.4f} {median:9.4f} {rate:20.3g}")
-        results[f"seconds_per_env_step_median_{target // 1000}k"] = median
-        results[f"seconds_per_env_step_{target // 1000}k"] = sec
-        results[f"particle_substeps_per_s_{target // 1000}k"] = rate
+        results[f"seconds_per_env_step_median_{k}"] = median
+        results[f"seconds_per_env_step_{k}"] = sec
+        results[f"particle_substeps_per_s_{k}"] = rate
         if target == 5000:
             results["particle_substeps_per_s"] = rate
             results["seconds_per_env_step"] = sec
             results["particles_5k"] = n
+        if changed is not None:
+            results[f"seconds_per_env_step_{k}_overrides"] = sec_changed
+            results[f"seconds_per_env_step_median_{k}_overrides"] = median_changed
+            results[f"overrides_time_ratio_{k}"] = sec_changed / sec
+            print(f"{n_changed:9d} {sec_changed:18.4f} {median_changed:9.4f} {'':20} with {overrides}: "
+                  f"{sec_changed / sec:.3f} x the defaults' time")
+    if changed is not None:
+        results["overrides"] = overrides
     # What does not scale with the particles (kernel launches, thread-pool dispatches, Python):
     # the same scene with ~100 particles.
     i, n, cup = moving_container_scene(world, 100)
