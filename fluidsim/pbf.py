@@ -209,11 +209,35 @@ class PBFSolver:
             self.lam[i] = d_lam
 
     @ti.func
+    def corrected_position(self, i, src: ti.i32, lam_i, grad_b, grad_ball, scale, sk, inv_w_dq, h, h2, c6, cs,
+                           scorr_n: ti.template()):
+        """x*_i + dp_i from pred row `src`, with collision response (`Boundary.project`):
+        dp_i = scale (sum_j (lambda_i + lambda_j + s_corr) grad W_ij + lambda_i grad_b), where the
+        ghost fluid mirrors the particle (lambda_ghost = lambda_i, gradient grad_b) and
+        s_corr = -sk (W / W(dq))^scorr_n (scorr_n = 0: none). The floating ball takes the ghost
+        term's reaction, at the same scale. The per-substep constants come in as arguments, read
+        once outside the particle loop."""
+        pi = self.pred[src, i]
+        dp = vec3(0.0, 0.0, 0.0)
+        for s in range(self.grid.length(i)):
+            j = self.grid.ids[i, s]
+            w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
+            coefficient = lam_i + self.lam[j]
+            if ti.static(scorr_n > 0):
+                coefficient -= sk * static_power(w * inv_w_dq, scorr_n)
+            dp += coefficient * g
+        dp += lam_i * grad_b
+        if self.ball.active[None]:
+            self.ball.push[i] += (lam_i * scale) * grad_ball
+        step = dp * scale
+        return self.boundary.project(i, pi + step, False, length(step))
+
+    @ti.func
     def apply_delta_p_and_collide(self, n: ti.i32, src: ti.i32, last: ti.i32, dt: ti.f32,
                                   scorr_n: ti.template(), serial: ti.template()):
         """dp_i = omega/rho0 sum_j (lambda_i + lambda_j + s_corr) grad W_ij (Eqs. 13-14, with the
-        over-relaxation omega = SimConfig.overrelaxation), collision
-        response (`Boundary.project`), x*_i += dp_i from pred row `src` into row 1 - src. In the
+        over-relaxation omega = SimConfig.overrelaxation) and collision response
+        (`corrected_position`), x*_i += dp_i from pred row `src` into row 1 - src. In the
         `last` iteration also `update_velocity_and_position` (it needs the particle's own position
         only, so it shares this loop instead of a parallel pass of its own: one thread-pool dispatch
         less).
@@ -226,21 +250,8 @@ class PBFSolver:
         scale = self.k["overrelaxation"][None] / rho0
         ti.loop_config(serialize=serial)
         for i in range(n):
-            pi = self.pred[src, i]
-            lam_i = self.lam[i]
-            dp = vec3(0.0, 0.0, 0.0)
-            for s in range(self.grid.length(i)):
-                j = self.grid.ids[i, s]
-                w, g = self.kernel_pair(pi - self.pred[src, j], h, h2, c6, cs)
-                # s_corr = -k (W / W(dq))^n
-                dp += (lam_i + self.lam[j] - sk * static_power(w * inv_w_dq, scorr_n)) * g
-            # Ghost fluid mirrors the particle (lambda_ghost = lambda_i); the ball takes the reaction,
-            # over-relaxed as the particle's own step is.
-            dp += lam_i * self.boundary_grad[i]
-            if self.ball.active[None]:
-                self.ball.push[i] += (lam_i * scale) * self.boundary_grad_ball[i]
-            step = dp * scale
-            p = self.boundary.project(i, pi + step, False, length(step))
+            p = self.corrected_position(i, src, self.lam[i], self.boundary_grad[i], self.boundary_grad_ball[i],
+                                        scale, sk, inv_w_dq, h, h2, c6, cs, scorr_n)
             self.pred[1 - src, i] = p
             if last:
                 self.update_velocity_and_position(i, p, dt)
@@ -248,10 +259,10 @@ class PBFSolver:
     @ti.kernel
     def apply_warm_start(self, n: ti.i32, serial: ti.template()):
         """Warm start: x*_i += 1/rho0 sum_j (L_i + L_j) grad W_ij (+ the ghosts' term and the ball's
-        reaction) with L = beta x the multipliers the last substep accumulated (lam_total: its
-        iterations' over-relaxed lambdas, the pressure that held the water up), from pred row 0
-        into row 1, with collision response. lam_total then holds L for this substep's iterations
-        to add to, so they correct only what changed since."""
+        reaction, `corrected_position` without s_corr) with L = beta x the multipliers the last
+        substep accumulated (lam_total: its iterations' over-relaxed lambdas, the pressure that
+        held the water up), from pred row 0 into row 1. lam_total then holds L for this substep's
+        iterations to add to, so they correct only what changed since."""
         h, h2, c6, cs = self.kernel_constants()
         beta = self.k["warm_start"][None]
         inv_rho0 = 1.0 / self.k["rest_density"][None]
@@ -262,19 +273,9 @@ class PBFSolver:
             self.lam_total[i] = carried
         ti.loop_config(serialize=serial)
         for i in range(n):
-            pi = self.pred[0, i]
-            lam_i = self.lam[i]
-            dp = vec3(0.0, 0.0, 0.0)
-            for s in range(self.grid.length(i)):
-                j = self.grid.ids[i, s]
-                w, g = self.kernel_pair(pi - self.pred[0, j], h, h2, c6, cs)
-                dp += (lam_i + self.lam[j]) * g
-            rho_b, grad_b, grad_ball = self.boundary.density(i, pi)
-            dp += lam_i * grad_b
-            if self.ball.active[None]:
-                self.ball.push[i] += (lam_i * inv_rho0) * grad_ball
-            step = dp * inv_rho0
-            self.pred[1, i] = self.boundary.project(i, pi + step, False, length(step))
+            rho_b, grad_b, grad_ball = self.boundary.density(i, self.pred[0, i])
+            self.pred[1, i] = self.corrected_position(i, 0, self.lam[i], grad_b, grad_ball, inv_rho0, 0.0, 1.0,
+                                                      h, h2, c6, cs, 0)
 
     @ti.func
     def update_velocity_and_position(self, i, p, dt):
