@@ -25,7 +25,8 @@ code, with a scalar remainder for the last `length % 8` entries; padded to a mul
 lists never take that slower remainder. The loops run to `length(i)`, which is bounded by the list
 capacity, a compile-time constant below 128: with that bound LLVM knows the trip count is small and
 does not interleave the vector body 4 times (a body that would only run for lengths of 32 and more,
-so lists of ~21 real neighbours would need padding to 32, most of it sentinel terms). On GPUs the width is 1 (no padding): a thread per particle gains nothing from it.
+so lists of ~21 real neighbours would need padding to 32, most of it sentinel terms). On GPUs the
+width is 1 (no padding): a thread per particle gains nothing from it.
 """
 
 import numpy as np

@@ -427,9 +427,10 @@ class PBFSolver:
 
         Macklin and Mueller 2013, Algorithm 1, in three kernel launches (four with warm start):
         `predict_and_find_neighbours` (apply forces and predict position, with collision response;
-        find neighbours), with SimConfig.warm_start `apply_warm_start`, `solver_iteration` cfg.iterations times (calculate lambda; calculate
-        delta p with s_corr, collision response, update x*; in the last one also update velocity and
-        position), `vorticity_and_xsph_viscosity` (vorticity confinement and XSPH viscosity).
+        find neighbours), with SimConfig.warm_start `apply_warm_start`, `solver_iteration`
+        cfg.iterations times (calculate lambda; calculate delta p with s_corr, collision response,
+        update x*; in the last one also update velocity and position),
+        `vorticity_and_xsph_viscosity` (vorticity confinement and XSPH viscosity).
         Where ours differs: solids are ghost fluid in the density (`fluidsim.boundary`); friction
         against tools before the velocity update; x = x* before, not after, the vorticity and
         viscosity stage; the floating ball's two-way coupling; an optional cohesion term with the

@@ -1,8 +1,8 @@
 """Throughput benchmarks: `python -m tools.bench {sim,render,tfn,tasks,overlap,all} [--json]`.
 
 Each suite lives in its own module (`tools/bench_<suite>.py`) with a `run(args) -> dict` function
-and an `add_arguments(parser)` function. With `--json` the last line printed is one JSON object, which names the CPU (`lscpu`'s model name)
-and whether it has AVX-512.
+and an `add_arguments(parser)` function. With `--json` the last line printed is one JSON object,
+which names the CPU (`lscpu`'s model name) and whether it has AVX-512.
 """
 from __future__ import annotations
 

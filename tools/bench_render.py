@@ -3,7 +3,8 @@
 Scene: a cup holding ~5k particles of water and a target cup, seen by the SoftGym PourWater
 camera (position (1.2, 1.5, 0.1), yaw 0.45 pi, pitch -65 deg, 45 deg vertical FOV). A frame is
 `Renderer.render(camera, rgb=False)` plus `build_cloud` (cups and water from pixels, 2000
-points; variants: image only, with RGB, ground-truth water, ground-truth water + FPS). Times are medians over repetitions after a warm-up (kernels compiled), in ms.
+points; variants: image only, with RGB, ground-truth water, ground-truth water + FPS). Times are
+medians over repetitions after a warm-up (kernels compiled), in ms.
 Target (issue 3): render_ms_128 <= 10 with 5k particles.
 
 `fluid_frame_ms_640x480`: one liquid-style video frame (`Renderer.video_frame`, fluidsim.liquid)

@@ -2,8 +2,9 @@
 
 Reports particle-substeps per second, seconds per env step (8 inner steps), the fixed cost of an
 env step (the scene with ~100 particles: launches; it runs its loops on one thread, see
-SimConfig.serial_max_particles), the Taichi thread count used, the time of a new world's first step in a fresh process (cold: empty Taichi cache;
-warm: cache filled) and a per-stage profile at 5k particles. Part of `python -m tools.bench sim [--json]`.
+SimConfig.serial_max_particles), the Taichi thread count used, the time of a new world's first
+step in a fresh process (cold: empty Taichi cache; warm: cache filled) and a per-stage profile at
+5k particles. Part of `python -m tools.bench sim [--json]`.
 
 `--set KEY=VALUE` (repeatable) times a SimConfig with those overrides against the defaults in the
 same run, the two scenes built in turn at each size, and reports the ratio of their times: the
