@@ -161,6 +161,31 @@ def test_flow_labels_follow_the_convention(tmp_path):
     assert torch.equal(small[0]["pos"], small[0]["pos"]) and len(small[0]["pos"]) == 50
 
 
+def test_labels_come_from_the_commanded_action_when_asked(tmp_path):
+    """train.action_labels: "executed" labels a clipped step with what the tool did, "commanded"
+    with what the demonstrator asked for (the official code's labels); anything else is refused."""
+    rng = np.random.default_rng(5)
+    pivot = np.array([0.3, 0.25, 0.12])
+    obs = _obs(rng, pivot)
+    executed, commanded = np.array([1e-3, 0, 0, 0, 0, 0]), np.array([4e-3, -1e-3, 0, 0, 0, 2e-2])
+    w = DatasetWriter(tmp_path, "PourWater-3D", SPEC3.class_names, [0, 1, 5])
+    w.add_episode(0, [{"points": obs["points"], "classes": obs["classes"], "tool_pose": np.eye(4), "pivot": pivot,
+                       "action": executed, "action_commanded": commanded, "state": np.zeros(2)}])
+    demos = DemoDataset(tmp_path)
+    tool = obs["classes"] == 0
+    p = obs["points"].astype(np.float64)
+    for labels, action in (("executed", executed), ("commanded", commanded)):
+        s = FlowDataset(demos, 1000, 250.0, action_labels=labels)[0]
+        np.testing.assert_allclose(s["action"].numpy(), action, atol=1e-7)
+        want = np.where(tool[:, None], _true_flow(p, action, pivot) * 250, 0)
+        np.testing.assert_allclose(s["flow"].numpy(), want, atol=1e-4)
+    with pytest.raises(ValueError, match="action_labels must be one of"):
+        FlowDataset(demos, 1000, 250.0, action_labels="planned")
+    from tfn.config import config_from_dict
+    with pytest.raises(ValueError, match="'train.action_labels' must be one of"):
+        config_from_dict({"train": {"action_labels": "planned"}})
+
+
 def test_resampled_clouds_change_by_epoch_and_repeat_by_seed(tmp_path):
     """resample: each epoch draws another subsample of a cloud (the same one again for the same
     epoch), its labels follow it, and over the epochs every point is seen; without resample the

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 from fluidsim.configtools import build, check_range, expand_dotted, load_yaml, merge, parse_overrides
 
+from .data import ACTION_LABELS
 from .hardware import PRECISIONS
 from .policies import PolicyConfig, image_channels
 from .rollout import check_registry_name
@@ -35,6 +36,7 @@ class TrainConfig:
     seed: int = 0
     cache_plans: bool = True             # cache sampling/neighbour indices per sample (same result)
     resample_points: bool = False        # a new subsample of each cloud over policy.max_points every epoch
+    action_labels: str = "executed"      # the labels' action: "executed" (what the tool did) or "commanded"
     compile: bool = False                # torch.compile the MLPs (experimental: slower here, 20-50 s warm-up)
     threads: int = 0                     # torch threads (0: torch's default)
     device: str = "cpu"                  # "cpu", "cuda", or "auto": CUDA when present (the paper protocol)
@@ -112,6 +114,9 @@ def config_from_dict(values: dict) -> Config:
                          f"got {cfg.policy.precision!r}")
     if cfg.train.device not in ("cpu", "cuda", "auto"):
         raise ValueError(f"config key 'train.device' must be 'cpu', 'cuda' or 'auto', got {cfg.train.device!r}")
+    if cfg.train.action_labels not in ACTION_LABELS:
+        raise ValueError(f"config key 'train.action_labels' must be one of {list(ACTION_LABELS)}, "
+                         f"got {cfg.train.action_labels!r}")
     if cfg.protocol not in ("paper", "cpu", "test"):
         raise ValueError(f"protocol must be 'paper', 'cpu' or 'test', got {cfg.protocol!r}")
     return cfg

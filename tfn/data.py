@@ -2,7 +2,8 @@
 
 Per step: the cloud (world frame, metres) is subsampled to at most `max_points` points (a fixed,
 seeded choice per step so cached indices stay valid), classes become one-hot features, and the
-labels are derived from the executed action `a` about the pivot (docs/interfaces.md) by
+labels are derived from the executed action `a` about the pivot (docs/interfaces.md; with
+`action_labels="commanded"` the action the demonstrator asked for, before the env clipped it) by
 fluidsim.transforms.delta_motion, the env's own rule: a point p moves to R* p + t0* with
 R* = exp(a_r), t0* = pivot + a_t - R* pivot; the flow label is fluidsim.pointcloud.tool_flow
 (R* p + t0* - p, metres) times `scale` on tool points (class 0) and 0 elsewhere.
@@ -29,6 +30,10 @@ from .networks import Hierarchy, build_plan, collate_plans
 
 TOOL_CLASS = 0
 IMAGE_KEYS = ("rgb", "depth", "seg_class")
+ACTION_LABELS = {"executed": "action", "commanded": "action_commanded"}
+"""The action a sample's labels come from -> its dataset key: what the tool did over the env step
+(the env clips a move that meets an obstacle), or what the demonstrator commanded (the official
+code's labels)."""
 
 
 def prepare_cloud(points: np.ndarray, classes: np.ndarray, num_classes: int, max_points: int,
@@ -75,6 +80,8 @@ class FlowDataset(torch.utils.data.Dataset):
             seed, t and epoch, so that over the epochs the network sees all of a cloud's points
             and cannot learn one fixed draw by heart; False: one draw per step for every epoch
             (its plan cached). Only clouds of more than max_points are subsampled at all.
+        action_labels: a key of ACTION_LABELS: the action the flow, rotation and translation
+            labels (and `action`) come from.
 
     A sample: pos (M, 3), x (M, C) one-hot, tool (M,) bool, flow (M, 3) scaled label, pivot (3,),
     action (6,) metres/radians, rot_gt (3, 3), t_gt (3,) (q -> R q + t0 in metres), plan (dict);
@@ -83,7 +90,10 @@ class FlowDataset(torch.utils.data.Dataset):
 
     def __init__(self, demos, max_points: int, scale: float, hierarchy: Hierarchy | None = None,
                  segmentation: bool = True, episodes: Sequence[int] | None = None, images: bool | None = None,
-                 resample: bool = False):
+                 resample: bool = False, action_labels: str = "executed"):
+        if action_labels not in ACTION_LABELS:
+            raise ValueError(f"action_labels must be one of {list(ACTION_LABELS)}, got {action_labels!r}")
+        self.action_key = ACTION_LABELS[action_labels]
         has_images = getattr(demos, "image_size", None) is not None
         if images and not has_images:
             raise ValueError(f"{getattr(demos, 'path', 'the dataset')}: has no camera images; record one with "
@@ -111,16 +121,17 @@ class FlowDataset(torch.utils.data.Dataset):
         episode_seed = int(self.demos.manifest["episodes"][i]["seed"])
         seed = (episode_seed, t, self.epoch) if self.resample else episode_seed * 100003 + t
         pts, cls = prepare_cloud(step["points"], step["classes"], self.num_classes, self.max_points, seed)
-        rot, t0 = delta_motion(step["action"], step["pivot"])
+        action = step[self.action_key]
+        rot, t0 = delta_motion(action, step["pivot"])
         tool = cls == TOOL_CLASS
-        flow = tool_flow(pts.astype(np.float64), step["action"], step["pivot"])
+        flow = tool_flow(pts.astype(np.float64), action, step["pivot"])
         flow = np.where(tool[:, None], flow * self.scale, 0.0)
         pos = torch.from_numpy(pts)
         sample = {
             "pos": pos, "x": torch.nn.functional.one_hot(torch.from_numpy(cls), self.num_classes).float(),
             "tool": torch.from_numpy(tool), "flow": torch.from_numpy(flow.astype(np.float32)),
             "pivot": torch.from_numpy(np.asarray(step["pivot"], np.float32)),
-            "action": torch.from_numpy(np.asarray(step["action"], np.float32)),
+            "action": torch.from_numpy(np.asarray(action, np.float32)),
             "rot_gt": torch.from_numpy(rot.astype(np.float32)),
             "t_gt": torch.from_numpy(t0.astype(np.float32)),
         }

@@ -240,7 +240,8 @@ class Workspace:
         cache_plans = cfg.train.cache_plans and self.policy.uses_cached_plan and not cfg.train.resample_points
         self.dataset = FlowDataset(self.demos, cfg.policy.max_points, cfg.policy.target_scale,
                                    cfg.policy.hierarchy if cache_plans else None, self.policy.segmentation,
-                                   episodes=range(cfg.data.num_demos), resample=cfg.train.resample_points)
+                                   episodes=range(cfg.data.num_demos), resample=cfg.train.resample_points,
+                                   action_labels=cfg.train.action_labels)
         self.eval_seeds = evaluation_seeds(cfg)
         overlap = set(self.eval_seeds) & set(self.demos.seeds[:cfg.data.num_demos])
         if overlap:
