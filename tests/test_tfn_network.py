@@ -117,6 +117,37 @@ def test_sampling_and_neighbours_per_cloud_never_touch_padding():
     assert int(kidx[2, :8].max()) < 4 and torch.allclose(w[:, :8].sum(-1), torch.ones(3, 8))
 
 
+def test_first_found_neighbours_are_the_reference_kernels_rule():
+    """selection="first" keeps the first k points of the ball in index order (so the set follows
+    the point order), "nearest" the k nearest whatever the order; padding is never picked."""
+    pos, _, counts = _clouds([60, 40])
+    pos[1, 40:] = 0.0                                         # padding inside every ball: never picked
+    idx, s = farthest_point_sample(pos, counts, 0.25)
+    centres = torch.stack([pos[b, idx[b]] for b in range(2)])
+    first = ball_query(pos, counts, centres, s, radius=0.3, k=5, selection="first")
+    nearest = ball_query(pos, counts, centres, s, radius=0.3, k=5)
+    crowded = 0
+    for b, n in enumerate(counts.tolist()):
+        for i in range(int(s[b])):
+            d = (pos[b, :n] - centres[b, i]).norm(dim=1)
+            inside = torch.nonzero(d <= 0.3).flatten().tolist()     # ascending indices
+            want = inside[:5] + [inside[0]] * (5 - len(inside[:5]))
+            assert first[b, i].tolist() == want
+            crowded += len(inside) > 5 and set(want) != set(nearest[b, i].tolist())
+    assert crowded > 0                                        # the two rules do differ somewhere
+    # reversing the cloud's order: the nearest set maps onto itself, the first-found set does not
+    rev = pos[0, :60].flip(0)[None]
+    c0 = centres[:1, :1]
+    n_fwd = set(ball_query(pos[:1], counts[:1], c0, torch.tensor([1]), 0.3, 5)[0, 0].tolist())
+    n_rev = {59 - j for j in ball_query(rev, counts[:1], c0, torch.tensor([1]), 0.3, 5)[0, 0].tolist()}
+    assert n_fwd == n_rev
+    f_rev = {59 - j for j in ball_query(rev, counts[:1], c0, torch.tensor([1]), 0.3, 5, "first")[0, 0].tolist()}
+    inside0 = torch.nonzero((pos[0, :60] - c0[0, 0]).norm(dim=1) <= 0.3).flatten().tolist()
+    assert f_rev == set(inside0[-5:])
+    with pytest.raises(ValueError, match="neighbour selection must be one of"):
+        ball_query(pos, counts, centres, s, radius=0.3, k=5, selection="random")
+
+
 def test_batched_equals_alone_and_padding_is_ignored():
     """Eval mode: a cloud in a padded batch gives its alone-output; tolerance 1e-5 for the
     different summation order of batched matmuls."""

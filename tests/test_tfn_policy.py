@@ -186,6 +186,28 @@ def test_labels_come_from_the_commanded_action_when_asked(tmp_path):
         config_from_dict({"train": {"action_labels": "planned"}})
 
 
+def test_first_found_neighbours_reach_training_and_acting(tmp_path):
+    """policy.neighbor_selection: "first" is the plan a training sample caches and the one the
+    policy builds when it acts (both from PolicyConfig.hierarchy); other values are refused."""
+    from tfn.config import config_from_dict
+    from tfn.networks import build_plan
+
+    rng = np.random.default_rng(6)
+    pivot = np.array([0.3, 0.25, 0.12])
+    obs = _obs(rng, pivot)
+    demos = _write_demo_dataset(tmp_path, [obs], [np.zeros(6)], [pivot])
+    cfg = PolicyConfig(method="toolflownet", neighbor_selection="first", **SMALL)
+    sample = FlowDataset(demos, cfg.max_points, 250.0, cfg.hierarchy)[0]
+    nearest = build_plan(sample["pos"][None], torch.tensor([len(sample["pos"])]), PolicyConfig(**SMALL).hierarchy)
+    first = build_plan(sample["pos"][None], torch.tensor([len(sample["pos"])]), cfg.hierarchy)
+    assert torch.equal(sample["plan"]["nbr1"].long(), first["nbr1"])
+    assert not torch.equal(first["nbr1"], nearest["nbr1"])        # a 60-point tool: balls hold more than 16
+    policy = build_policy(cfg, SPEC3)
+    assert np.all(np.isfinite(policy.act(obs)))
+    with pytest.raises(ValueError, match="'policy.neighbor_selection' must be one of"):
+        config_from_dict({"policy": {"neighbor_selection": "random"}})
+
+
 def test_resampled_clouds_change_by_epoch_and_repeat_by_seed(tmp_path):
     """resample: each epoch draws another subsample of a cloud (the same one again for the same
     epoch), its labels follow it, and over the epochs every point is seen; without resample the

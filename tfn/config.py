@@ -15,6 +15,7 @@ from fluidsim.configtools import build, check_range, expand_dotted, load_yaml, m
 
 from .data import ACTION_LABELS
 from .hardware import PRECISIONS
+from .pointops import NEIGHBOR_SELECTIONS
 from .policies import PolicyConfig, image_channels
 from .rollout import check_registry_name
 
@@ -114,6 +115,9 @@ def config_from_dict(values: dict) -> Config:
                          f"got {cfg.policy.precision!r}")
     if cfg.train.device not in ("cpu", "cuda", "auto"):
         raise ValueError(f"config key 'train.device' must be 'cpu', 'cuda' or 'auto', got {cfg.train.device!r}")
+    if cfg.policy.neighbor_selection not in NEIGHBOR_SELECTIONS:
+        raise ValueError(f"config key 'policy.neighbor_selection' must be one of {list(NEIGHBOR_SELECTIONS)}, "
+                         f"got {cfg.policy.neighbor_selection!r}")
     if cfg.train.action_labels not in ACTION_LABELS:
         raise ValueError(f"config key 'train.action_labels' must be one of {list(ACTION_LABELS)}, "
                          f"got {cfg.train.action_labels!r}")

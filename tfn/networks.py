@@ -30,6 +30,7 @@ class Hierarchy:
     radius2: float = 0.4     # metres
     neighbors2: int = 64
     knn: int = 3             # feature propagation neighbours (FP2, FP1)
+    neighbor_selection: str = "nearest"   # ball query: the k "nearest" or the "first" k by index (pointops)
 
 
 PLAN_LEVEL = {  # which level indexes dim 1 of each plan tensor (for padding when collating)
@@ -47,10 +48,10 @@ def build_plan(pos: torch.Tensor, counts: torch.Tensor, h: Hierarchy, segmentati
     pos = pos.float()
     idx1, c1 = farthest_point_sample(pos, counts, h.ratio1)
     pos1 = batched_gather(pos, idx1)
-    nbr1 = ball_query(pos, counts, pos1, c1, h.radius1, h.neighbors1)
+    nbr1 = ball_query(pos, counts, pos1, c1, h.radius1, h.neighbors1, h.neighbor_selection)
     idx2, c2 = farthest_point_sample(pos1, c1, h.ratio2)
     pos2 = batched_gather(pos1, idx2)
-    nbr2 = ball_query(pos1, c1, pos2, c2, h.radius2, h.neighbors2)
+    nbr2 = ball_query(pos1, c1, pos2, c2, h.radius2, h.neighbors2, h.neighbor_selection)
     plan = {"counts0": counts.long(), "counts1": c1, "counts2": c2,
             "idx1": idx1, "nbr1": nbr1, "idx2": idx2, "nbr2": nbr2}
     if segmentation:

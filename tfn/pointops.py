@@ -13,6 +13,7 @@ gets the same indices alone or in a batch. Positions are metres; radii are metre
 - `ball_query`: for each centre, the k nearest points within the radius, the nearest (the centre
   itself) first and the others in index order (a max over them does not depend on the order, and
   no sort is needed); empty slots repeat the nearest, which leaves a max aggregation unchanged.
+  `selection="first"` keeps the first k in index order instead, as the reference CUDA kernel.
 - `knn_weights`: k nearest source points per target and inverse squared distance weights
   (PointNet++ feature propagation); missing neighbours get weight 0.
 
@@ -115,25 +116,60 @@ def _k_smallest_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2
     return vals, ind
 
 
+NEIGHBOR_SELECTIONS = ("nearest", "first")
+"""Which k points of a ball a query keeps: the k nearest, or the first k in the cloud's index order
+(the reference PointNet++ CUDA kernel's rule, so the set depends on the point order)."""
+
+
 def ball_query(pos: torch.Tensor, counts: torch.Tensor, centres: torch.Tensor, centre_counts: torch.Tensor,
-               radius: float, k: int) -> torch.Tensor:
-    """Up to k nearest neighbours within `radius` of each centre, the nearest first, then by index.
+               radius: float, k: int, selection: str = "nearest") -> torch.Tensor:
+    """Up to k neighbours within `radius` of each centre.
+
+    With selection "nearest" (native where built): the k nearest, the nearest (the centre) first,
+    then by index. With "first" (PyTorch code): the first k in index order. Which ones, not their
+    order, is what a max over them sees.
 
     Args: pos (B, N, 3), counts (B,); centres (B, S, 3), centre_counts (B,) (centres are points
     of the same cloud, so each has itself as a neighbour).
-    Returns: nbr (B, S, k) int64 into N; missing neighbours repeat the nearest one.
+    Returns: nbr (B, S, k) int64 into N; missing neighbours repeat the nearest (with "first": the
+    first) one.
     """
     if k > 255:
         raise ValueError(f"at most 255 neighbours are supported, got {k}")   # tfn.modules max backward
+    if selection not in NEIGHBOR_SELECTIONS:
+        raise ValueError(f"neighbour selection must be one of {list(NEIGHBOR_SELECTIONS)}, got {selection!r}")
     b, s = centres.shape[:2]
     nbr = torch.zeros(b, s, k, dtype=torch.long, device=pos.device)
     for i in range(b):
         n_i, s_i = int(counts[i]), int(centre_counts[i])
+        if selection == "first":
+            nbr[i, :s_i] = _first_within(centres[i, :s_i].float(), pos[i, :n_i].float(), k, radius * radius)
+            continue
         vals, ind = _k_smallest_within(centres[i, :s_i].float(), pos[i, :n_i].float(), k, radius * radius,
                                        index_order=True)
         ind = torch.where(torch.isinf(vals), ind[:, :1], ind)
         nbr[i, :s_i] = ind
     return nbr
+
+
+def _first_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2: float) -> torch.Tensor:
+    """Per centre, the indices of the first k of `pts` (index order) with squared distance <=
+    radius2, missing ones repeating the first: (M, k) int64. Each centre is one of the points, so
+    every row finds at least itself."""
+    m, n = centres.shape[0], pts.shape[0]
+    k_eff = min(k, n)
+    rows_per_block = max(1, _BLOCK_PAIRS // max(n, 1))
+    index = torch.arange(n, dtype=torch.float32, device=pts.device)
+    out = []
+    for lo in range(0, m, rows_per_block):
+        inside = _pair_sqdist(centres[lo:lo + rows_per_block], pts) <= radius2
+        key = torch.where(inside, index, float("inf"))
+        vals, ind = torch.topk(key, k_eff, dim=1, largest=False, sorted=True)
+        out.append(torch.where(torch.isinf(vals), ind[:, :1], ind))
+    ind = torch.cat(out)
+    if k_eff < k:
+        ind = torch.cat([ind, ind[:, :1].expand(m, k - k_eff)], 1)
+    return ind
 
 
 def knn_weights(src_pos: torch.Tensor, src_counts: torch.Tensor, dst_pos: torch.Tensor,

@@ -54,6 +54,7 @@ class PolicyConfig:
     radius2: float = 0.4             # metres
     ratio1: float = 0.5
     ratio2: float = 0.25
+    neighbor_selection: str = "nearest"   # ball query: the k "nearest" in the ball, or the "first" k by index
     skip_connections: bool = True    # False: the "No Skip Conn." ablation
     dropout: float = 0.5
     target_scale: float = 250.0      # flows/actions are learnt in metres * target_scale
@@ -67,7 +68,8 @@ class PolicyConfig:
 
     @property
     def hierarchy(self) -> Hierarchy:
-        return Hierarchy(self.ratio1, self.radius1, self.neighbors1, self.ratio2, self.radius2, self.neighbors2)
+        return Hierarchy(self.ratio1, self.radius1, self.neighbors1, self.ratio2, self.radius2, self.neighbors2,
+                         neighbor_selection=self.neighbor_selection)
 
 
 class Policy(nn.Module):
