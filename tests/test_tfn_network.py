@@ -362,6 +362,23 @@ def test_native_ball_query_with_distance_ties():
             assert (idx[q, m:] == chosen[0]).all() and np.isinf(d2[q, m:]).all()
 
 
+def test_native_first_found_ball_query_matches_the_pytorch_rule(monkeypatch):
+    """The C kernel's first-found mode and the PyTorch code pick the same indices, ties and
+    duplicate points included (the same float32 distances: differences summed x, y, z)."""
+    from tfn import native, pointops
+    if native.library() is None:
+        pytest.skip("no C compiler: the PyTorch path is the only one")
+    rng = np.random.default_rng(8)
+    for n, k, radius in ((700, 64, 0.25), (300, 20, 0.5), (40, 5, 1.0)):
+        pts = torch.from_numpy((rng.integers(0, 6, (n, 3)) * 0.1).astype(np.float32))
+        centres = pts[rng.choice(n, 50)]
+        native_idx = pointops._first_within(centres, pts, k, radius * radius)
+        with monkeypatch.context() as patch:
+            patch.setattr(pointops, "_native_ok", lambda t: False)
+            torch_idx = pointops._first_within(centres, pts, k, radius * radius)
+        assert torch.equal(native_idx, torch_idx)
+
+
 @pytest.mark.parametrize("n, m, start", [(1500, 450, 0), (1500, 1000, 17), (60, 60, 5)])
 def test_native_fps_matches_the_numpy_rule_with_ties(n, m, start):
     """On a lattice (exact distance ties everywhere, duplicate points) the C farthest point

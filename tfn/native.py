@@ -403,13 +403,15 @@ def _dtype_flag(t) -> int:
 
 
 def knn(points: np.ndarray, queries: np.ndarray, k: int, radius2: float = -1.0, index_order: bool = False,
-        threads: int = 1):
+        threads: int = 1, first_found: bool = False):
     """k nearest `points` (n, 3) of each query (s, 3), within radius2 if >= 0 -> (idx, d2) (s, k),
-    nearest first, the others by distance or (index_order) by index. Queries are split over
+    nearest first, the others by distance or (index_order) by index; with `first_found`, the first
+    k within radius2 in index order instead (missing ones repeat the first). Queries are split over
     `threads` threads (each query alone: the same result for any count)."""
     points, queries = _c(points, np.float32), _c(queries, np.float32)
     idx = np.empty((len(queries), k), np.int64)
     d2 = np.empty((len(queries), k), np.float32)
     library().tfn_knn(points.ctypes.data, len(points), queries.ctypes.data, len(queries),
-                      float(radius2), k, int(index_order), int(threads), idx.ctypes.data, d2.ctypes.data)
+                      float(radius2), k, 2 if first_found else int(index_order), int(threads), idx.ctypes.data,
+                      d2.ctypes.data)
     return idx, d2

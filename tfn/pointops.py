@@ -125,9 +125,8 @@ def ball_query(pos: torch.Tensor, counts: torch.Tensor, centres: torch.Tensor, c
                radius: float, k: int, selection: str = "nearest") -> torch.Tensor:
     """Up to k neighbours within `radius` of each centre.
 
-    With selection "nearest" (native where built): the k nearest, the nearest (the centre) first,
-    then by index. With "first" (PyTorch code): the first k in index order. Which ones, not their
-    order, is what a max over them sees.
+    With selection "nearest": the k nearest, the nearest (the centre) first, then by index. With
+    "first": the first k in index order. Which ones, not their order, is what a max over them sees.
 
     Args: pos (B, N, 3), counts (B,); centres (B, S, 3), centre_counts (B,) (centres are points
     of the same cloud, so each has itself as a neighbour).
@@ -156,6 +155,10 @@ def _first_within(centres: torch.Tensor, pts: torch.Tensor, k: int, radius2: flo
     """Per centre, the indices of the first k of `pts` (index order) with squared distance <=
     radius2, missing ones repeating the first: (M, k) int64. Each centre is one of the points, so
     every row finds at least itself."""
+    if _native_ok(pts):
+        ind, _ = native.knn(pts.numpy(), centres.numpy(), k, radius2, threads=torch.get_num_threads(),
+                            first_found=True)
+        return torch.from_numpy(ind)
     m, n = centres.shape[0], pts.shape[0]
     k_eff = min(k, n)
     rows_per_block = max(1, _BLOCK_PAIRS // max(n, 1))

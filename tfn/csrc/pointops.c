@@ -183,8 +183,10 @@ static int64_t select_nearest(const uint32_t *db, const uint32_t *di, int64_t m,
 
 /* for each of s queries: the k nearest of n points with d2 <= r2 (r2 < 0: no radius), nearest
    first, then by distance (index_order 0) or by index (index_order 1: a ball query, whose max does
-   not care, skips the sort); out_i (s, k), out_d (s, k) (missing: index of the nearest found,
-   distance INFINITY). Queries are split over `threads` threads; each is computed alone. */
+   not care, skips the sort); or (index_order 2) the first k within r2 in index order, the
+   reference PointNet++ ball query's rule. out_i (s, k), out_d (s, k) (missing: index of the
+   nearest found, with 2 of the first found, distance INFINITY). Queries are split over `threads`
+   threads; each is computed alone. */
 typedef struct {
     int64_t lo, hi, part;                  /* job_rows */
     const float *c, *qry; int64_t n, k, index_order; float limit; int64_t *out_i; float *out_d;
@@ -204,6 +206,17 @@ static void *knn_rows(void *arg) {
     for (int64_t q = jb->lo; q < jb->hi; q++) {
         float *bd = out_d + q * k;
         int64_t *bi = out_i + q * k, m = 0;
+        if (index_order == 2) {           /* the first k within the radius, in index order */
+            for (int64_t lo = 0; lo < n && m < k; lo += 16) {
+                int64_t hi = lo + 16 < n ? lo + 16 : n;
+                float blk[16];
+                sq_dists_range(c, n, qry + 3 * q, lo, hi, blk);
+                for (int64_t i = lo; i < hi && m < k; i++)
+                    if (blk[i - lo] <= limit) { bd[m] = blk[i - lo]; bi[m] = i; m++; }
+            }
+            for (int64_t j = m; j < k; j++) { bd[j] = INFINITY; bi[j] = m ? bi[0] : 0; }
+            continue;
+        }
         if (k <= 4 || !index_order) {     /* keep a sorted buffer while scanning */
             float thr = limit;                /* admit d <= thr while filling, then d < cand[k-1].d */
             for (int64_t lo = 0; lo < n; lo += 16) {
