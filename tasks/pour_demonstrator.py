@@ -9,6 +9,9 @@ back to upright about the lip -> rest. After a step the env's collision clipping
 lip is raised by `nudge_up`. Actions are per-inner-step 6-vector deltas about the pivot, scaled
 down as a whole when a component would pass the env's bounds (the motion keeps its shape), and
 returned as the env's `action_dims` subset. Metres, radians, world frame y-up.
+
+With `tilt_about: pivot` the cup tilts about its pivot (the centre of its floor), as SoftGym's
+expert did. The pivot stays where the approach put it (`_pivot_goal`), raised by the nudges.
 """
 from __future__ import annotations
 
@@ -17,10 +20,17 @@ import numpy as np
 from fluidsim.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 
+TILT_CENTRES = ("lip", "pivot")
+"""What the pour tilts about (`demonstrator.tilt_about`): the pouring lip, or the cup's pivot."""
+
+
 class PourDemonstrator:
     """callable(obs, info) -> action; restarts its plan whenever the env is at step 0."""
 
     def __init__(self, env, cfg: dict):
+        if cfg.get("tilt_about") not in TILT_CENTRES:
+            raise ValueError(f"demonstrator.tilt_about must be one of {list(TILT_CENTRES)}, "
+                             f"got {cfg.get('tilt_about')!r}")
         self.env, self.cfg = env, cfg
         self._episode_key = None
 
@@ -37,8 +47,11 @@ class PourDemonstrator:
         spill = np.arctan2(2 * max(cup.height - cup.wall - water_height, 0.0), cup.inner_x)
         self.slow_from = max(0.0, spill - float(cfg["slow_tilt_margin"]))
         self.rim_y = target.height + float(cfg["clearance"])
-        lip_x = t_pose[0, 3] - target.inner_x / 2 + float(cfg["lip_offset_fraction"]) * target.inner_x
-        self.goal = np.array([lip_x - cup.outer_half[0], self.rim_y, t_pose[2, 3]])
+        if cfg["tilt_about"] == "lip":
+            lip_x = t_pose[0, 3] - target.inner_x / 2 + float(cfg["lip_offset_fraction"]) * target.inner_x
+            self.goal = np.array([lip_x - cup.outer_half[0], self.rim_y, t_pose[2, 3]])
+        else:
+            self.goal = self._pivot_goal(cup, t_pose, spill)
         # Until the floor clears the rim, the cup's +x side stays left of the target's outer wall.
         self.safe_right_x = t_pose[0, 3] - target.outer_half[0] - 0.01
         half = cup.outer_half
@@ -46,6 +59,19 @@ class PourDemonstrator:
                                        for y in (0.0, cup.height) for sz in (-1, 1)])
         self.phase, self.velocity, self.nudge, self.hold_left = "approach", np.zeros(3), 0.0, int(cfg["hold_steps"])
         self.lip_world = None
+
+    def _pivot_goal(self, cup, target_pose: np.ndarray, spill: float) -> np.ndarray:
+        """Where the pivot waits while the cup tilts about it: the lip over the target's centre at
+        `spill`, the tilt at which still water reaches it, and the cup's lowest corner above the
+        rim at every tilt up to that one (past it, a blocked step raises the cup)."""
+        half, height = cup.outer_half[0], cup.height
+        corners = np.array([[sx * half, y] for sx in (-1, 1) for y in (0.0, height)])
+        lowest = 0.0
+        for tilt in np.linspace(0.0, spill, 64):
+            c, s = np.cos(tilt), np.sin(tilt)        # rotation by -tilt about z, in the xy plane
+            lowest = min(lowest, float(np.min(corners[:, 1] * c - corners[:, 0] * s)))
+        lip_dx = half * np.cos(spill) + height * np.sin(spill)
+        return np.array([target_pose[0, 3] - lip_dx, self.rim_y - lowest, target_pose[2, 3]])
 
     @staticmethod
     def tilt_of(rotation: np.ndarray) -> float:
@@ -102,13 +128,18 @@ class PourDemonstrator:
             return self._pour(pose)
         return np.concatenate([self.velocity, rotation])
 
-    def _lip_move(self, pose, next_tilt: float) -> np.ndarray:
-        """Delta per inner step that brings the cup to `next_tilt` in one env step, lip on its path."""
+    def _tilt_move(self, pose, next_tilt: float) -> np.ndarray:
+        """Delta per inner step that brings the cup to `next_tilt` in one env step: about the lip
+        (kept on its path, lowered as the body swings clear of the rim), or about the pivot (kept
+        at the approach's goal, raised by the nudges)."""
         reps = self.env.action_repeat
-        lip = self.lip_world.copy()
-        lip[1] = self.rim_y + self.nudge + self.cup_height * max(np.cos(next_tilt), 0.0)
         rot_next = rotvec_to_matrix([0.0, 0.0, -next_tilt])
-        pivot_next = lip - rot_next @ self.lip_local
+        if self.cfg["tilt_about"] == "lip":
+            lip = self.lip_world.copy()
+            lip[1] = self.rim_y + self.nudge + self.cup_height * max(np.cos(next_tilt), 0.0)
+            pivot_next = lip - rot_next @ self.lip_local
+        else:
+            pivot_next = self.goal + [0.0, self.nudge, 0.0]
         rotation = matrix_to_rotvec(rot_next @ pose[:3, :3].T)
         return np.concatenate([(pivot_next - pose[:3, 3]) / reps, rotation / reps])
 
@@ -119,21 +150,21 @@ class PourDemonstrator:
             self.phase = "hold"
             return self._hold(pose, self._info)
         rate = float(cfg["fast_tilt_rate"] if tilt < self.slow_from else cfg["tilt_rate"])
-        return self._lip_move(pose, min(tilt + reps * rate, float(cfg["max_tilt"])))
+        return self._tilt_move(pose, min(tilt + reps * rate, float(cfg["max_tilt"])))
 
     def _hold(self, pose, info) -> np.ndarray:
         self.hold_left -= 1
         if self.hold_left < 0 or info.get("fraction_in_cup", 1.0) <= float(self.cfg["empty_fraction"]):
             self.phase = "back"
             return self._back(pose)
-        return self._lip_move(pose, self.tilt_of(pose[:3, :3]))
+        return self._tilt_move(pose, self.tilt_of(pose[:3, :3]))
 
     def _back(self, pose) -> np.ndarray:
         tilt = self.tilt_of(pose[:3, :3])
         if tilt <= 1e-3:
             self.phase = "rest"
             return self._rest(pose)
-        return self._lip_move(pose, max(tilt - self.env.action_repeat * float(self.cfg["tilt_back_rate"]), 0.0))
+        return self._tilt_move(pose, max(tilt - self.env.action_repeat * float(self.cfg["tilt_back_rate"]), 0.0))
 
     def _rest(self, pose) -> np.ndarray:
         return np.zeros(6)

@@ -366,3 +366,26 @@ def test_generation_with_a_bad_override_writes_nothing(tmp_path):
     with pytest.raises(ValueError, match="'PourWater-3D.scene.gap' must be a list"):
         tasks.generate_dataset("PourWater-3D", 1, str(out), 0, **{"scene.gap": "oops"})
     assert not (out / "manifest.json").exists()
+
+
+def test_the_pivot_demonstrator_tilts_about_the_pivot_and_pours():
+    """demonstrator.tilt_about: pivot (SoftGym's expert, here at its 120 degrees and 0.5 degree per
+    inner step): while it pours, the pivot moves only up (the nudges of blocked steps), never
+    sideways, and the water lands in the target; an unknown centre is refused."""
+    env = env_for("PourWater-3D", **SMALL, **{"demonstrator.tilt_about": "pivot", "demonstrator.max_tilt": 2.094,
+                                              "demonstrator.fast_tilt_rate": 0.008727})
+    demo = env.unwrapped.demonstrator()
+    obs, info = env.reset(seed=2)
+    pivots, done = [], False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(demo(obs, info))
+        if demo.phase in ("pour", "hold"):
+            pivots.append(env.unwrapped.tool_pose()[:3, 3].copy())
+        done = terminated or truncated
+    pivots = np.array(pivots)
+    assert len(pivots) > 10
+    assert np.abs(pivots[:, [0, 2]] - pivots[0, [0, 2]]).max() < 1e-4      # metres: no sideways move
+    assert np.all(np.diff(pivots[:, 1]) > -1e-4)                            # only raised
+    assert info["success"], info
+    with pytest.raises(ValueError, match="tilt_about must be one of"):
+        tasks.make("PourWater-3D", **SMALL, **{"demonstrator.tilt_about": "rim"}).unwrapped.demonstrator()

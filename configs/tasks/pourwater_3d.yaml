@@ -70,6 +70,7 @@ demonstrator:
   max_speed: 0.008                 # m per inner step while carrying water (0.8 m/s)
   accel: 0.0015                    # change of commanded speed per env step (m per inner step)
   clearance: 0.03                  # controlled cup floor above the target rim (m)
+  tilt_about: lip                  # the pour tilts about the lip, or the "pivot" (SoftGym's expert)
   lip_offset_fraction: 0.1         # lip over the target cavity at this fraction of its width
   tilt_rate: 0.008727              # rad per inner step while pouring (0.5 degree)
   fast_tilt_rate: 0.012            # rad per inner step until the water nears the lip
