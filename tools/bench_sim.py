@@ -162,7 +162,8 @@ def run(args) -> dict:
 
     overrides = dict(getattr(args, "overrides", []))
     world = World()
-    # Same capacity, so both Worlds share one solver's fields: each builds its scene in turn.
+    # Both Worlds share one solver's fields (unless an override changes a capacity): each builds
+    # its scene in turn.
     changed = World(SimConfig().replace(**overrides)) if overrides else None
     results: dict = {}
     steps = 4 if args.quick else args.steps
