@@ -87,6 +87,7 @@ def test_commanded_labels_come_from_the_demonstrator(run, tmp_path):
     ({"rollouts": 1, "steps": "5"}, "must look like A:B"),
     ({"rollouts": 1, "steps": "9:3"}, "0 <= A < B"),
     ({"rollouts": 1, "steps": "400:"}, "no steps in the window"),
+    ({"data": "D", "episodes": 3}, "has 2 episodes, --episodes asks for 3"),
 ])
 def test_bad_arguments_say_what_to_pass(run, args, message):
     ckpt, data = run

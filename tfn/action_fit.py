@@ -30,6 +30,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from fluidsim.configtools import expand_dotted
+
 from .checkpoint import load_policy, load_raw
 from .config import config_from_dict
 from .data import ACTION_LABELS
@@ -93,7 +95,9 @@ def _dataset_pairs(path: str, spec: TaskSpec, label_key: str, episodes: int | No
     if list(data.class_names) != list(spec.class_names) or list(data.action_dims) != list(spec.action_dims):
         raise ValueError(f"{path}: classes {data.class_names} and action dims {data.action_dims}, but the "
                          f"checkpoint's are {list(spec.class_names)} and {list(spec.action_dims)}")
-    n = data.num_episodes if episodes is None else min(int(episodes), data.num_episodes)
+    if episodes is not None and int(episodes) > data.num_episodes:
+        raise ValueError(f"{path}: has {data.num_episodes} episodes, --episodes asks for {episodes}")
+    n = data.num_episodes if episodes is None else int(episodes)
     for i in range(n):
         for t in range(lo, data.episode_length(i) if hi is None else min(hi, data.episode_length(i))):
             step = data.step(i, t)
@@ -138,7 +142,7 @@ def action_fit(checkpoint_path: str, data: str | None = None, episodes: int | No
     if data is not None:
         pairs = _dataset_pairs(data, spec, label_key, episodes, lo, hi)
     else:
-        env = make_env(cfg.eval.env_factory, spec.task, cfg.data.task_overrides or {})
+        env = make_env(cfg.eval.env_factory, spec.task, expand_dotted(cfg.data.task_overrides or {}))
         info = env.unwrapped.spec_info
         env_dims = [int(d) for d in spec_field(info, "action_dims")]
         if env_dims != list(spec.action_dims):
