@@ -143,6 +143,17 @@ def test_a_checkpoint_of_another_task_spec_is_refused(trained):
         checkpoint.load_policy(str(run / "best.pt"), TaskSpec("PourWater-3D", ["tool", "target"], [0, 1, 5]))
 
 
+def test_evaluate_reads_the_checkpoint_file_once(trained, monkeypatch):
+    """A checkpoint can be large (optimizer state, history): evaluation rebuilds the policy from
+    the payload it has read, and the file may even be gone by then."""
+    run, _ = trained
+    reads = []
+    real_load = checkpoint.torch.load
+    monkeypatch.setattr(checkpoint.torch, "load", lambda *a, **k: reads.append(a[0]) or real_load(*a, **k))
+    summary = tfn_evaluate.evaluate(str(run / "best.pt"), episodes=1, progress=False)
+    assert reads == [str(run / "best.pt")] and summary["episodes"] == 1
+
+
 def test_weights_of_another_method_are_refused(tmp_path, trained):
     _, payload = trained
     other = json.loads(json.dumps(payload["config"]))

@@ -32,7 +32,7 @@ import numpy as np
 
 from fluidsim.configtools import expand_dotted
 
-from .checkpoint import load_policy, load_raw
+from .checkpoint import load_raw, policy_from_payload
 from .config import config_from_dict
 from .data import ACTION_LABELS
 from .policies import TaskSpec
@@ -136,7 +136,7 @@ def action_fit(checkpoint_path: str, data: str | None = None, episodes: int | No
     payload = load_raw(checkpoint_path)
     cfg = config_from_dict(payload["config"])
     spec = TaskSpec(payload["task"], list(payload["class_names"]), [int(d) for d in payload["action_dims"]])
-    policy, _ = load_policy(payload["path"], spec)
+    policy, _ = policy_from_payload(payload, spec)
     label_key = ACTION_LABELS[cfg.train.action_labels]
     env, seeds = None, []
     if data is not None:

@@ -91,8 +91,13 @@ def load_weights(policy: Policy, payload: dict) -> None:
 
 
 def load_policy(path: str, expect: TaskSpec | None = None) -> tuple[Policy, dict]:
-    """Rebuild the policy of a checkpoint; with `expect`, its task/classes/action dims must match."""
-    payload = load_raw(path)
+    """Rebuild the policy of the checkpoint at `path` (a file or run directory, as `load_raw`);
+    with `expect`, its task/classes/action dims must match. -> (policy in eval mode, payload)."""
+    return policy_from_payload(load_raw(path), expect)
+
+
+def policy_from_payload(payload: dict, expect: TaskSpec | None = None) -> tuple[Policy, dict]:
+    """`load_policy` for a checkpoint already read by `load_raw` (the file is not read again)."""
     cfg = config_from_dict(payload["config"])
     spec = TaskSpec(payload["task"], payload["class_names"], payload["action_dims"])
     if expect is not None:

@@ -25,7 +25,7 @@ import sys
 from fluidsim.configtools import expand_dotted, merge, parse_overrides
 from tasks.video import CaptionRecorder, write_video
 
-from .checkpoint import load_policy, load_raw
+from .checkpoint import load_raw, policy_from_payload
 from .config import config_from_dict
 from .perf import tune_malloc
 from .policies import TaskSpec
@@ -50,7 +50,7 @@ def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None
     info = env.unwrapped.spec_info
     expect = TaskSpec(payload["task"], list(spec_field(info, "class_names")),
                       [int(d) for d in spec_field(info, "action_dims")])
-    policy, _ = load_policy(payload["path"], expect)
+    policy, _ = policy_from_payload(payload, expect)
     n = cfg.eval.episodes if episodes is None else episodes
     start = cfg.eval.seed_start if seed is None else seed
     seeds = list(range(start, start + n))
