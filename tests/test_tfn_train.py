@@ -145,7 +145,7 @@ def test_a_checkpoint_of_another_task_spec_is_refused(trained):
 
 def test_evaluate_reads_the_checkpoint_file_once(trained, monkeypatch):
     """A checkpoint can be large (optimizer state, history): evaluation rebuilds the policy from
-    the payload it has read, and the file may even be gone by then."""
+    the payload it has read instead of reading the file again."""
     run, _ = trained
     reads = []
     real_load = checkpoint.torch.load
