@@ -191,6 +191,18 @@ def test_no_skip_network_gives_every_point_the_same_flow():
         assert (skip(pos, x, counts)[0, :80].std(0) > 1e-4).all()
 
 
+@pytest.mark.parametrize("sizes", [[80], [80, 80], [80, 50]])
+def test_no_skip_network_inference_equals_its_reference_path(sizes):
+    """The inference path (eval, no grad) of the No Skip network equals the eval-mode path with
+    autograd (1e-6: float rounding), with and without padding, and for a single cloud (as a
+    rollout asks), where the global feature reaches every point as a broadcast view."""
+    pos, x, counts = _clouds(sizes, seed=3)
+    net = PointNet2Segmentation(2, hierarchy=SMALL, skip_connections=False).eval()
+    with torch.no_grad():
+        fast = net(pos, x, counts)
+    torch.testing.assert_close(fast, net(pos, x, counts).detach(), atol=1e-6, rtol=1e-5)
+
+
 def test_training_mode_batchnorm_ignores_padding():
     """Training-mode BatchNorm statistics come from real points only: adding padding rows to a
     batch leaves the output unchanged (1e-5: summation order)."""

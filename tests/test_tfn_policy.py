@@ -380,6 +380,10 @@ def test_each_method_and_ablation_learns(tmp_path, name):
         opt.step()
         losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < 0.5 * losses[0], (losses[0], losses[-5:])
+    policy.eval()                   # and it acts, as an evaluation rollout asks it to
+    obs = {**clouds[0], **_images(clouds[0])} if name.split()[0] in IMAGE_CONFIGS else clouds[0]
+    action = policy.act(obs)
+    assert action.shape == (len(SPEC3.action_dims),) and np.all(np.isfinite(action))
 
 
 def _image_obs(rng, pivot=(0.25, 0.2, 0.1)):

@@ -324,6 +324,11 @@ class FPModule(nn.Module):
         nn_ = self.nn
         w_coarse, w_skip, bias = self._eval_first_layer(x_coarse.shape[-1])
         h = nn.functional.linear(x_coarse.to(nn_.compute_dtype), w_coarse, bias)   # (B, S, C1)
+        if idx is None and not (self.skip and x_skip is not None):
+            # every point gets its cloud's one coarse feature (the No Skip ablation's global
+            # level): the per-row MLP runs once per cloud, and padding rows are zero as below
+            out = nn_(h, None, first_normalized=True)                              # (B, 1, C)
+            return out.expand(-1, valid.shape[1], -1) * valid[..., None].to(out.dtype)
         h = h.expand(-1, valid.shape[1], -1) if idx is None else interpolate(h, idx, weights)
         if self.skip and x_skip is not None:
             h = h + nn.functional.linear(x_skip.to(nn_.compute_dtype), w_skip)
