@@ -356,7 +356,8 @@ def test_each_method_and_ablation_learns(tmp_path, name):
     """Each Table 1 row we ship trains: 60 Adam steps on four clouds with known rigid motions
     (for the image rows: the clouds' synthetic camera images, resized from 40 to 32 pixels) take
     its loss below half its starting value (the starting loss of a random network is of the
-    order of the motion itself; a method that cannot learn stays there)."""
+    order of the motion itself; a method that cannot learn stays there). Then, in eval mode, it
+    acts on one observation as a rollout asks it to: a finite action of the task's dims."""
     torch.manual_seed(0)
     rng = np.random.default_rng(5)
     clouds, actions, pivots = [], [], []
@@ -380,7 +381,7 @@ def test_each_method_and_ablation_learns(tmp_path, name):
         opt.step()
         losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < 0.5 * losses[0], (losses[0], losses[-5:])
-    policy.eval()                   # and it acts, as an evaluation rollout asks it to
+    policy.eval()
     obs = {**clouds[0], **_images(clouds[0])} if name.split()[0] in IMAGE_CONFIGS else clouds[0]
     action = policy.act(obs)
     assert action.shape == (len(SPEC3.action_dims),) and np.all(np.isfinite(action))
