@@ -58,6 +58,26 @@ def test_dambreak_late_front_speed_today(slab):
     assert 0.0 < slab["energy_lost"] < 0.25, slab["energy_lost"]
 
 
+def test_late_front_runs_at_the_speed_of_water_one_particle_deep(slab):
+    """The late front's lag is the particles' size: shallow water one spacing deep moves at
+    sqrt(2) (1 - sqrt(s / a)) = 1.06 (a/16), and the simulated front runs just above it (measured
+    1.12: the coasting tip keeps a little more), far below Martin and Moyce's 1.43. Held to within
+    [1.0, 1.15] x that speed; at a/8 and a/12 the measured ratios are 1.12 and 1.04
+    (docs/validation/README.md)."""
+    ratio = slab["front_speed_late"] / slab["front_speed_one_layer"]
+    assert abs(slab["front_speed_one_layer"] - np.sqrt(2) * 0.75) < 1e-9   # a = 16 spacings
+    assert 1.0 <= ratio <= 1.15, (slab["front_speed_late"], slab["front_speed_one_layer"])
+
+
+def test_the_two_measured_fronts_differ_by_more_than_the_goal():
+    """Koshizuka and Oka's front against Martin and Moyce's at Martin and Moyce's times: +7.1% at
+    T = 1.19 (ahead, as the simulated front), -8.8% at T = 2.65 (behind): the two experiments are
+    further apart than the 5% goal asks of the simulator."""
+    apart = dambreak.measurements_rel_diff()
+    assert abs(apart["max_abs"] - 0.088) < 0.002
+    assert apart["rel_diff"].max() > 0.07 and apart["rel_diff"].min() < -0.085
+
+
 def test_late_front_speed_is_the_slope_over_the_late_window():
     """A front advancing as Z = 1 + 1.3 T has slope 1.3 whatever it did before T = 2; Martin and
     Moyce's points give ~1.43, close to Ritter's 1.41 (their late front is the ideal one)."""

@@ -40,7 +40,11 @@ def _case_table():
             if friction_rate is not None:   # a function: read only when the case runs
                 overrides = {"friction_rate": friction_rate(), **overrides}
             r = dambreak.run(spacing=spacing, width=width, tank=kind, overrides=overrides)
-            return [dambreak.describe(r)], dambreak.summary(r, prefix), [(dambreak.plot, [r], png, title)]
+            apart = dambreak.measurements_rel_diff()["max_abs"]
+            figures = {**dambreak.summary(r, prefix), "front_measurements_max_rel_diff": apart}
+            lines = [dambreak.describe(r), f"  (the two measured fronts, Koshizuka & Oka against Martin & Moyce: up to "
+                                           f"{apart:.1%} apart)"]
+            return lines, figures, [(dambreak.plot, [r], png, title)]
         return run
 
     def resolution(spacing, overrides):
@@ -48,7 +52,9 @@ def _case_table():
         mm = [r["martin_moyce_1952"] for r in rs]
         figures = {"resolution_spacing_m": [r["spacing"] for r in rs],
                    "resolution_front_max_rel_err": [e["max_rel_err"] for e in mm],
-                   "resolution_front_mean_rel_err": [e["mean_rel_err"] for e in mm]}
+                   "resolution_front_mean_rel_err": [e["mean_rel_err"] for e in mm],
+                   "resolution_front_speed_late": [r["front_speed_late"] for r in rs],
+                   "resolution_front_speed_one_layer": [r["front_speed_one_layer"] for r in rs]}
         plots = [(dambreak.plot, rs, "dambreak_resolution_fronts.png", "dam break, slab, three spacings"),
                  (dambreak.plot_resolution, rs, "dambreak_resolution.png", None)]
         return ["  " + dambreak.describe(r) for r in rs], figures, plots

@@ -15,7 +15,8 @@ Measures, dimensionless as the references are (`tools.validate.reference`):
   spacing is the extent of the foremost particle's cube of water, so Z = 1 at t = 0;
 - the late front speed dZ/dT, a least-squares slope over T in `LATE_WINDOW` (the simulated front
   at every inner step there; Martin and Moyce's points there), against Ritter's shallow-water
-  limit 2/sqrt(2) ~ 1.41 (`RITTER_FRONT_SPEED`);
+  limit 2/sqrt(2) ~ 1.41 (`RITTER_FRONT_SPEED`) and against the speed of shallow water one
+  particle deep (`one_layer_front_speed`), the thinnest layer particles of one spacing can form;
 - the energy lost: the share of the potential energy released by the end of the run that is not
   kinetic energy then (0 for an ideal fluid before the front reaches the end wall);
 - the residual height at the wall H = (max y + spacing/2) / a of the particles within 1.5 spacings
@@ -123,6 +124,7 @@ def run(spacing: float | None = None, side: float = DEFAULT_SIDE, width: str = "
     for name, ref in FRONT_REFERENCES.items():
         out[name] = front_errors(out["T"], out["Z"], ref)
     out["front_speed_late"] = late_front_speed(out["T"], out["Z"])
+    out["front_speed_one_layer"] = one_layer_front_speed(s, a)
     ref = MARTIN_MOYCE_HEIGHT
     inside = ref[:, 0] <= out["tau"][-1]
     out["height_max_abs_err"] = float(np.max(np.abs(np.interp(ref[inside, 0], out["tau"], out["H"])
@@ -153,6 +155,30 @@ MEASURED_LATE_SPEED = late_front_speed(MARTIN_MOYCE_FRONT[:, 0], MARTIN_MOYCE_FR
 """Martin and Moyce's front speed dZ/dT over LATE_WINDOW (their points there, ~1.4)."""
 
 
+def one_layer_front_speed(spacing: float, side: float) -> float:
+    """dZ/dT of Ritter's dam-break flow where it is one spacing deep: RITTER_FRONT_SPEED x
+    (1 - sqrt(spacing / side)).
+
+    Along Ritter's solution water of depth d moves at u = 2 sqrt(g a) - 2 sqrt(g d) (the Riemann
+    invariant u + 2 sqrt(g d) = 2 sqrt(g a) of the still column). The ideal front is where d -> 0;
+    particles of one spacing cannot form a layer thinner than one particle, and a single layer is
+    below rest density (no neighbours above it), so the unilateral density constraint no longer
+    pushes it and its particles coast at about the speed the flow had where it was one particle
+    deep. This is the front speed a particle method reaches at this spacing, up to the coasting
+    tip's small excess; it tends to Ritter's only as sqrt(spacing / side) -> 0."""
+    return RITTER_FRONT_SPEED * (1.0 - math.sqrt(spacing / side))
+
+
+def measurements_rel_diff() -> dict:
+    """How far the two measured fronts are apart: Koshizuka and Oka's (interpolated) against
+    Martin and Moyce's at Martin and Moyce's times in FRONT_WINDOW, within Koshizuka and Oka's
+    span. -> {T, rel_diff (signed, (Z_KO - Z_MM) / Z_MM), max_abs}"""
+    mm, ko = MARTIN_MOYCE_FRONT, FRONT_REFERENCES["koshizuka_oka_1996"]
+    pick = (mm[:, 0] >= FRONT_WINDOW[0]) & (mm[:, 0] <= min(FRONT_WINDOW[1], ko[-1, 0]))
+    rel = (np.interp(mm[pick, 0], ko[:, 0], ko[:, 1]) - mm[pick, 1]) / mm[pick, 1]
+    return dict(T=mm[pick, 0], rel_diff=rel, max_abs=float(np.max(np.abs(rel))))
+
+
 def resolution(overrides: dict | None = None, side: float = DEFAULT_SIDE, counts=RESOLUTION_PARTICLES) -> list[dict]:
     """The slab dam break at spacings side / count for each count (coarse to fine)."""
     return [run(spacing=side / c, side=side, width="slab", overrides=overrides) for c in counts]
@@ -164,7 +190,8 @@ def summary(result: dict, prefix: str = "dambreak") -> dict:
     return {f"{prefix}_front_max_rel_err": mm["max_rel_err"], f"{prefix}_front_mean_rel_err": mm["mean_rel_err"],
             f"{prefix}_front_rel_err_T3": mm["rel_err_T3"], f"{prefix}_koshizuka_oka_max_rel_err": ko["max_rel_err"],
             f"{prefix}_height_max_abs_err": result["height_max_abs_err"],
-            f"{prefix}_front_speed_late": result["front_speed_late"], f"{prefix}_energy_lost": result["energy_lost"],
+            f"{prefix}_front_speed_late": result["front_speed_late"],
+            f"{prefix}_front_speed_one_layer": result["front_speed_one_layer"], f"{prefix}_energy_lost": result["energy_lost"],
             f"{prefix}_particles_kept": bool(result["particles_kept"])}
 
 
@@ -174,7 +201,8 @@ def describe(result: dict) -> str:
             f"{result['particles']} particles): front vs Martin & Moyce max |err| {mm['max_rel_err']:.1%}, mean "
             f"{mm['mean_rel_err']:.1%}, at T = {mm['T3']:.2f} {mm['rel_err_T3']:+.1%}; vs Koshizuka & Oka max "
             f"{ko['max_rel_err']:.1%}; late front speed dZ/dT {result['front_speed_late']:.2f} (Martin & Moyce "
-            f"{MEASURED_LATE_SPEED:.2f}, Ritter {RITTER_FRONT_SPEED:.2f}); energy lost {result['energy_lost']:.0%} of "
+            f"{MEASURED_LATE_SPEED:.2f}, Ritter {RITTER_FRONT_SPEED:.2f}, shallow water one particle deep "
+            f"{result['front_speed_one_layer']:.2f}); energy lost {result['energy_lost']:.0%} of "
             f"the released; wall height max |err| {result['height_max_abs_err']:.3f} a")
 
 
@@ -199,9 +227,19 @@ def plot(results: list[dict], path, title: str) -> None:
 
 
 def plot_resolution(results: list[dict], path) -> None:
-    """Max and mean front error against the spacing (log-log)."""
+    """Max and mean front error against the spacing (log-log), and the late front speed against
+    the spacing beside the speed of shallow water one particle deep."""
     s = [r["spacing"] for r in results]
-    fig, ax = figure(1, (5, 4))
+    fig, (ax, ax2) = figure(2, (10, 4))
+    ax2.plot(s, [r["front_speed_late"] for r in results], "o-", label="simulated, dZ/dT over T in [2, 3.15]")
+    fine = np.linspace(0.0, max(s), 100)
+    ax2.plot(fine, [one_layer_front_speed(f, results[0]["side"]) for f in fine], "k--",
+             label="shallow water one spacing deep")
+    ax2.axhline(MEASURED_LATE_SPEED, color="k", ls=":", label="Martin & Moyce 1952")
+    ax2.axhline(RITTER_FRONT_SPEED, color="0.5", ls="-.", label="Ritter (ideal front)")
+    ax2.set(xlabel="spacing (m)", ylabel="late front speed dZ/dT", title="late front speed", xlim=(0, None))
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=7)
     ax.loglog(s, [r["martin_moyce_1952"]["max_rel_err"] for r in results], "o-", label="max |error|")
     ax.loglog(s, [r["martin_moyce_1952"]["mean_rel_err"] for r in results], "s-", label="mean |error|")
     ax.axhline(0.05, color="k", ls=":", label="goal 5%")
