@@ -188,9 +188,11 @@ def test_serial_substeps_match_parallel_ones(world):
     """Small scenes run a substep's loops on one thread (SimConfig.serial_max_particles). LLVM
     compiles the serial and the parallel loop forms separately (with fast math), so the two agree
     to float rounding, not bit for bit: after one inner step of the scripted scene (175
-    particles, a ball) positions within 3e-8 m (two float32 spacings at 0.14 m, the scene's
-    largest height) and velocities within 6e-6 m/s (that difference over a 0.005 s substep); each
-    form is itself deterministic."""
+    particles, a ball) positions within 1.2e-7 m (eight float32 spacings at 0.14 m, the scene's
+    largest height) and velocities within 2.4e-5 m/s (that difference over a 0.005 s substep); each
+    form is itself deterministic. Measured: up to 3e-8 m with AVX2's 8-float vectors (Zen 3), 6e-8 m
+    and 1.2e-5 m/s with AVX-512's 16 (AMD EPYC with AVX-512): the wider the vector, the more
+    the two forms' sums are reordered."""
     cfg = world.cfg
     runs = {}
     try:
@@ -203,8 +205,8 @@ def test_serial_substeps_match_parallel_ones(world):
     for name, (first, again) in runs.items():
         assert all(np.array_equal(u, v) for u, v in zip(first, again)), name
     (pos_s, vel_s, ball_s), (pos_p, vel_p, ball_p) = runs["serial"][0], runs["parallel"][0]
-    assert np.abs(pos_s - pos_p).max() <= 3e-8
-    assert np.abs(vel_s - vel_p).max() <= 6e-6
+    assert np.abs(pos_s - pos_p).max() <= 1.2e-7
+    assert np.abs(vel_s - vel_p).max() <= 2.4e-5
     assert np.abs(ball_s - ball_p).max() <= 1e-8
 
 

@@ -65,7 +65,11 @@ def test_rollouts_ask_the_policy_on_the_states_the_demonstrator_visits(run):
     assert from_rollouts["samples"] == from_data["samples"] == 24
     for name, s in from_data["dims"].items():
         for key, v in s.items():
-            assert from_rollouts["dims"][name][key] == pytest.approx(v, rel=1e-5, abs=1e-9), (name, key)
+            got = from_rollouts["dims"][name][key]
+            if v is None:   # a constant column (an untrained net in bf16 can predict one): no corr
+                assert got is None, (name, key, got)
+            else:
+                assert got == pytest.approx(v, rel=1e-5, abs=1e-9), (name, key)
 
 
 def test_commanded_labels_come_from_the_demonstrator(run, tmp_path):
