@@ -164,8 +164,8 @@ def one_layer_front_speed(spacing: float, side: float) -> float:
     particles of one spacing cannot form a layer thinner than one particle, and a single layer is
     below rest density (no neighbours above it), so the unilateral density constraint no longer
     pushes it and its particles coast at about the speed the flow had where it was one particle
-    deep. This is the front speed a particle method reaches at this spacing, up to the coasting
-    tip's small excess; it tends to Ritter's only as sqrt(spacing / side) -> 0."""
+    deep. The simulated late front runs at 1.04-1.12 times this speed (a/12 to a/8,
+    docs/validation); it tends to Ritter's only as sqrt(spacing / side) -> 0."""
     return RITTER_FRONT_SPEED * (1.0 - math.sqrt(spacing / side))
 
 
