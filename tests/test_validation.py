@@ -74,8 +74,8 @@ def test_the_two_measured_fronts_differ_by_more_than_the_goal():
     T = 1.19 (ahead, as the simulated front), -8.8% at T = 2.65 (behind): the two experiments are
     further apart than the 5% goal asks of the simulator."""
     apart = dambreak.measurements_rel_diff()
-    assert abs(apart["max_abs"] - 0.088) < 0.002
-    assert apart["rel_diff"].max() > 0.07 and apart["rel_diff"].min() < -0.085
+    assert abs(apart["max_rel_err"] - 0.088) < 0.002
+    assert apart["rel_err"].max() > 0.07 and apart["rel_err"].min() < -0.085
 
 
 def test_late_front_speed_is_the_slope_over_the_late_window():

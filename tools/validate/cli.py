@@ -40,7 +40,7 @@ def _case_table():
             if friction_rate is not None:   # a function: read only when the case runs
                 overrides = {"friction_rate": friction_rate(), **overrides}
             r = dambreak.run(spacing=spacing, width=width, tank=kind, overrides=overrides)
-            apart = dambreak.measurements_rel_diff()["max_abs"]
+            apart = dambreak.measurements_rel_diff()["max_rel_err"]
             figures = {**dambreak.summary(r, prefix), "front_measurements_max_rel_diff": apart}
             lines = [dambreak.describe(r), f"  (the two measured fronts, Koshizuka & Oka against Martin & Moyce: up to "
                                            f"{apart:.1%} apart)"]

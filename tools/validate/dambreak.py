@@ -170,13 +170,11 @@ def one_layer_front_speed(spacing: float, side: float) -> float:
 
 
 def measurements_rel_diff() -> dict:
-    """How far the two measured fronts are apart: Koshizuka and Oka's (interpolated) against
-    Martin and Moyce's at Martin and Moyce's times in FRONT_WINDOW, within Koshizuka and Oka's
-    span. -> {T, rel_diff (signed, (Z_KO - Z_MM) / Z_MM), max_abs}"""
-    mm, ko = MARTIN_MOYCE_FRONT, FRONT_REFERENCES["koshizuka_oka_1996"]
-    pick = (mm[:, 0] >= FRONT_WINDOW[0]) & (mm[:, 0] <= min(FRONT_WINDOW[1], ko[-1, 0]))
-    rel = (np.interp(mm[pick, 0], ko[:, 0], ko[:, 1]) - mm[pick, 1]) / mm[pick, 1]
-    return dict(T=mm[pick, 0], rel_diff=rel, max_abs=float(np.max(np.abs(rel))))
+    """How far the two measured fronts are apart: Koshizuka and Oka's front scored against Martin
+    and Moyce's as a simulated one is (`front_errors`: at Martin and Moyce's times in FRONT_WINDOW,
+    within Koshizuka and Oka's span; signed, (Z_KO - Z_MM) / Z_MM)."""
+    ko = FRONT_REFERENCES["koshizuka_oka_1996"]
+    return front_errors(ko[:, 0], ko[:, 1], MARTIN_MOYCE_FRONT)
 
 
 def resolution(overrides: dict | None = None, side: float = DEFAULT_SIDE, counts=RESOLUTION_PARTICLES) -> list[dict]:
