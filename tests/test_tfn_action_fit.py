@@ -7,11 +7,9 @@ import torch
 
 from tasks.dataset import DemoDataset
 from tfn import action_fit, checkpoint
-from tfn.config import Config, config_to_dict
-from tfn.policies import PolicyConfig, TaskSpec, build_policy
 
 import test_tfn_fake_env
-from test_tfn_fake_env import ACTION_DIMS, CLASS_NAMES
+from test_tfn_fake_env import ACTION_DIMS
 
 EVAL_SEED = 3
 
@@ -20,13 +18,7 @@ EVAL_SEED = 3
 def run(tmp_path_factory):
     """An untrained fake-task checkpoint (eval seeds from EVAL_SEED) and a dataset of those seeds."""
     root = tmp_path_factory.mktemp("fit")
-    torch.manual_seed(0)
-    cfg = Config(task="FakePlace-3D", protocol="test")
-    cfg.policy = PolicyConfig(method="directvector", max_points=128, neighbors1=8, neighbors2=8)
-    cfg.eval.env_factory, cfg.eval.seed_start = "fake", EVAL_SEED
-    policy = build_policy(cfg.policy, TaskSpec("FakePlace-3D", CLASS_NAMES, ACTION_DIMS))
-    ckpt = str(root / "fake.pt")
-    checkpoint.save(ckpt, policy, config_to_dict(cfg))
+    ckpt = test_tfn_fake_env.untrained_checkpoint(root / "fake.pt", EVAL_SEED)
     data = test_tfn_fake_env.generate("FakePlace-3D", 2, str(root / "data"), EVAL_SEED)
     return ckpt, data
 

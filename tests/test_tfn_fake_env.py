@@ -124,6 +124,22 @@ def generate(task: str, num_episodes: int, out_dir: str, seed: int, **overrides)
     return out_dir
 
 
+def untrained_checkpoint(path: str, eval_seed: int, method: str = "directvector") -> str:
+    """A fake-task checkpoint of an untrained policy (torch seed 0), evaluated from `eval_seed` on
+    the fake env factory; -> its path."""
+    import torch
+    from tfn import checkpoint
+    from tfn.config import Config, config_to_dict
+    from tfn.policies import PolicyConfig, TaskSpec, build_policy
+    torch.manual_seed(0)
+    cfg = Config(task="FakePlace-3D", protocol="test")
+    cfg.policy = PolicyConfig(method=method, max_points=128, neighbors1=8, neighbors2=8)
+    cfg.eval.env_factory, cfg.eval.seed_start = "fake", eval_seed
+    policy = build_policy(cfg.policy, TaskSpec("FakePlace-3D", CLASS_NAMES, ACTION_DIMS))
+    checkpoint.save(str(path), policy, config_to_dict(cfg))
+    return str(path)
+
+
 from tfn.rollout import register_env_factory, register_generator  # noqa: E402
 
 register_env_factory("fake", make)      # eval.env_factory: fake

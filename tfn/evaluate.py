@@ -34,26 +34,45 @@ from .rollout import make_env, run_episodes, spec_field, success_rate
 DEFAULT_VIDEO_FPS = 10.0   # frames per second of a video when the env's metadata names no render_fps
 
 
+def open_run_env(checkpoint_path: str, task_overrides: dict | None = None, **extra):
+    """The checkpoint's payload and config and the run's env (its `data.task_overrides` with
+    `task_overrides` merged over them, nested task options; `extra` goes to the env factory, e.g.
+    render_mode) -> (payload, cfg, env, the overrides the env was made with)."""
+    payload = load_raw(checkpoint_path)
+    cfg = config_from_dict(payload["config"])
+    overrides = merge(expand_dotted(cfg.data.task_overrides or {}), task_overrides or {}, strict=False)
+    return payload, cfg, make_env(cfg.eval.env_factory, payload["task"], overrides, **extra), overrides
+
+
+def policy_for_env(payload: dict, env):
+    """The checkpoint's policy, refused (ValueError) where its task, classes or action dims are not the env's."""
+    info = env.unwrapped.spec_info
+    expect = TaskSpec(payload["task"], list(spec_field(info, "class_names")),
+                      [int(d) for d in spec_field(info, "action_dims")])
+    return policy_from_payload(payload, expect)[0]
+
+
+def eval_seeds(cfg, episodes: int | None = None, seed: int | None = None) -> list[int]:
+    """Seeds seed .. seed + episodes - 1; defaults: the run's `eval.seed_start` and `eval.episodes`."""
+    n = cfg.eval.episodes if episodes is None else int(episodes)
+    if n < 1:
+        raise ValueError(f"--episodes must be at least 1, got {n}")
+    start = cfg.eval.seed_start if seed is None else int(seed)
+    return list(range(start, start + n))
+
+
 def evaluate(checkpoint_path: str, episodes: int | None = None, seed: int | None = None,
              video: bool = False, progress: bool = True, task_overrides: dict | None = None) -> dict:
     """Roll the checkpoint's policy out for `episodes` seeds from `seed` (defaults: the run's eval
     settings), in the run's env with `task_overrides` (nested task options) merged over the run's
     own; -> the summary dict that `--json` prints, whose `task_overrides` are those the env was
     made with. `progress` is accepted for callers that pass it; evaluation prints no progress bar."""
-    payload = load_raw(checkpoint_path)
-    cfg = config_from_dict(payload["config"])
-    overrides = merge(expand_dotted(cfg.data.task_overrides or {}), task_overrides or {}, strict=False)
-    extra = {"render_mode": "rgb_array"} if video else {}
-    env = make_env(cfg.eval.env_factory, payload["task"], overrides, **extra)
+    payload, cfg, env, overrides = open_run_env(checkpoint_path, task_overrides,
+                                                **({"render_mode": "rgb_array"} if video else {}))
     if video:
         env = CaptionRecorder(env)
-    info = env.unwrapped.spec_info
-    expect = TaskSpec(payload["task"], list(spec_field(info, "class_names")),
-                      [int(d) for d in spec_field(info, "action_dims")])
-    policy, _ = policy_from_payload(payload, expect)
-    n = cfg.eval.episodes if episodes is None else episodes
-    start = cfg.eval.seed_start if seed is None else seed
-    seeds = list(range(start, start + n))
+    policy = policy_for_env(payload, env)
+    seeds = eval_seeds(cfg, episodes, seed)
     frames: list = []
     on_frame = frames.append if video else None
     act = (lambda obs, info: policy.act(obs)) if not video else _overlaying_actor(policy, env, frames)
@@ -94,13 +113,19 @@ def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
     return act
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tfn.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True)
-    parser.add_argument("--episodes", type=int, default=None)
-    parser.add_argument("--seed", type=int, default=None, help="first evaluation seed")
+def add_rollout_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of a command that rolls a checkpoint out in its run's env: --checkpoint,
+    --episodes, --seed, --set KEY=VALUE (repeatable; `parse_overrides` reads them)."""
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint file or a run directory (its best.pt)")
+    parser.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes")
+    parser.add_argument("--seed", type=int, default=None, help="first seed (default: the run's eval.seed_start)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="a task option over the run's own, YAML value (e.g. collision=slide); repeatable")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tfn.evaluate", description=__doc__.splitlines()[0])
+    add_rollout_arguments(parser)
     parser.add_argument("--video", action="store_true")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
