@@ -31,7 +31,7 @@ def _metrics(run_dir):
 
 
 def _assert_same_run(tmp_path, a: str, b: str, summary_a: dict, summary_b: dict):
-    keys = ("epoch", "success", "episodes", "mean_return", "normalized_success")
+    keys = ("epoch", "success", "episodes", "mean_return", "normalized_success", "successful_seeds")
     assert [{k: e[k] for k in keys} for e in summary_a["evaluations"]] == \
            [{k: e[k] for k in keys} for e in summary_b["evaluations"]]
     assert summary_a["best_epoch"] == summary_b["best_epoch"]

@@ -53,6 +53,8 @@ def test_train_then_evaluate_writes_summary(tmp_path, capsys):
     best = next(e for e in summary["evaluations"] if e["success"] == summary["best_success"])
     assert again["success_rate"] == best["success"]
     assert np.mean([r["return"] for r in again["results"]]) == pytest.approx(best["mean_return"], rel=1e-6)
+    assert best["successful_seeds"] == [r["seed"] for r in again["results"] if r["success"]]
+    assert len(best["successful_seeds"]) == round(best["success"] * best["episodes"])
     assert tfn_evaluate.main(["--checkpoint", str(run / "best.pt"), "--episodes", "1", "--video"]) == 0
     assert (run / "videos" / "episode_100000.mp4").is_file()
     # --set changes a task option over the run's own: here the fake task's horizon (25 steps)

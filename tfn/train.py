@@ -366,7 +366,8 @@ class Workspace:
             results, seconds = p["job"].result()
             self.pending.pop(0)
             ev = {"success": success_rate(results), "episodes": len(results),
-                  "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0}
+                  "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0,
+                  "successful_seeds": [int(r["seed"]) for r in results if r["success"]]}
             ev["normalized_success"] = ev["success"] / demo_success if demo_success else None
             ev.update(epoch=p["epoch"], kind="eval", time_s=round(seconds, 3))
             self.history.append(ev)
