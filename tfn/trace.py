@@ -32,7 +32,8 @@ from .perf import tune_malloc
 
 ROTATION_ONSET_DEG = 10.0
 """A rotation from the start pose past this (degrees) counts as the tool's manoeuvre begun: above
-the few degrees a policy drifts by while translating, below a pour's or a scoop's tens."""
+the few degrees a policy drifts by while translating, below a pour's or a scoop's tens. (Where a
+6D task starts the tool tilted, as PourWater-6D does, undoing that tilt can pass it first.)"""
 
 
 def rotation_from(start: np.ndarray, rot: np.ndarray) -> np.ndarray:
