@@ -24,7 +24,6 @@ it cannot tell the sign of that motion from its input. `--json` ends with one JS
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Callable, Iterator
 
@@ -33,6 +32,7 @@ import numpy as np
 from fluidsim.configtools import expand_dotted
 
 from .checkpoint import load_raw, policy_from_payload
+from .cli import run_and_report
 from .config import config_from_dict
 from .data import ACTION_LABELS
 from .policies import TaskSpec
@@ -190,20 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", default=None, help="A:B, the steps A <= t < B of each episode")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    from tqdm import tqdm
-
-    bar = tqdm(desc="action fit", unit="step", file=sys.stderr)
-    try:
-        out = action_fit(args.checkpoint, args.data, args.episodes, args.rollouts, args.seed, args.steps,
-                         progress=bar.update)
-    except (FileNotFoundError, ValueError) as e:
-        bar.close()
-        parser.exit(2, f"error: {e}\n")
-    bar.close()
-    print(format_table(out))
-    if args.json:
-        print(json.dumps(out, sort_keys=True))
-    return 0
+    return run_and_report(parser, lambda progress: action_fit(args.checkpoint, args.data, args.episodes, args.rollouts,
+                                                           args.seed, args.steps, progress=progress),
+                          format_table, args.json, "action fit", "step")
 
 
 if __name__ == "__main__":

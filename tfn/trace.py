@@ -26,6 +26,7 @@ import torch
 
 from fluidsim.configtools import parse_overrides
 
+from .cli import run_and_report
 from .evaluate import add_rollout_arguments, eval_seeds, open_run_env, policy_for_env
 from .geometry import so3_log
 from .perf import tune_malloc
@@ -143,20 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     tune_malloc()
-    from tqdm import tqdm
-
-    bar = tqdm(desc="trace", unit="episode", file=sys.stderr)
-    try:
-        result = trace(args.checkpoint, args.episodes, args.seed, parse_overrides(args.set), args.out,
-                       progress=bar.update)
-    except (FileNotFoundError, ValueError) as e:
-        parser.exit(2, f"error: {e}\n")
-    finally:
-        bar.close()
-    print(format_table(result))
-    if args.json:
-        print(json.dumps(result, sort_keys=True))
-    return 0
+    return run_and_report(parser, lambda progress: trace(args.checkpoint, args.episodes, args.seed,
+                                                      parse_overrides(args.set), args.out, progress),
+                          format_table, args.json, "trace", "episode")
 
 
 if __name__ == "__main__":
