@@ -1,10 +1,21 @@
-"""What the command-line tools that analyse a checkpoint share: the progress bar and the report."""
+"""What the command-line tools that analyse a checkpoint share: the rollout options, the progress
+bar and the report."""
 from __future__ import annotations
 
 import argparse
 import json
 import sys
 from typing import Callable
+
+
+def add_rollout_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of a command that rolls a checkpoint out in its run's env: --checkpoint,
+    --episodes, --seed, --set KEY=VALUE (repeatable; `parse_overrides` reads them)."""
+    parser.add_argument("--checkpoint", required=True, help="a checkpoint file or a run directory (its best.pt)")
+    parser.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes")
+    parser.add_argument("--seed", type=int, default=None, help="first seed (default: the run's eval.seed_start)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a task option over the run's own, YAML value (e.g. collision=slide); repeatable")
 
 
 def run_and_report(parser: argparse.ArgumentParser, compute: Callable[[Callable[[], object]], dict],

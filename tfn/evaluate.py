@@ -26,6 +26,7 @@ from fluidsim.configtools import expand_dotted, merge, parse_overrides
 from tasks.video import CaptionRecorder, write_video
 
 from .checkpoint import load_raw, policy_from_payload
+from .cli import add_rollout_arguments
 from .config import config_from_dict
 from .perf import tune_malloc
 from .policies import TaskSpec
@@ -111,16 +112,6 @@ def _overlaying_actor(policy, env, frames: list, scale: float = 10.0):
         return prediction["action"]
 
     return act
-
-
-def add_rollout_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of a command that rolls a checkpoint out in its run's env: --checkpoint,
-    --episodes, --seed, --set KEY=VALUE (repeatable; `parse_overrides` reads them)."""
-    parser.add_argument("--checkpoint", required=True, help="a checkpoint file or a run directory (its best.pt)")
-    parser.add_argument("--episodes", type=int, default=None, help="default: the run's eval.episodes")
-    parser.add_argument("--seed", type=int, default=None, help="first seed (default: the run's eval.seed_start)")
-    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="a task option over the run's own, YAML value (e.g. collision=slide); repeatable")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,8 +26,8 @@ import torch
 
 from fluidsim.configtools import parse_overrides
 
-from .cli import run_and_report
-from .evaluate import add_rollout_arguments, eval_seeds, open_run_env, policy_for_env
+from .cli import add_rollout_arguments, run_and_report
+from .evaluate import eval_seeds, open_run_env, policy_for_env
 from .geometry import so3_log
 from .perf import tune_malloc
 
