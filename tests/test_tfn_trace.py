@@ -73,3 +73,9 @@ def test_cli_prints_a_row_per_episode_and_refuses_bad_input(ckpt, capsys, tmp_pa
     with pytest.raises(SystemExit):
         trace.main(["--checkpoint", str(tmp_path / "missing.pt")])
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_an_env_without_a_demonstrator_is_refused(ckpt, monkeypatch):
+    monkeypatch.setattr(test_tfn_fake_env.FakePlaceEnv, "demonstrator", None)
+    with pytest.raises(ValueError, match="FakePlaceEnv has no demonstrator"):
+        trace.trace(ckpt, episodes=1)

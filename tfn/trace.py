@@ -17,6 +17,7 @@ line. `tfn.action_fit` is the open-loop counterpart: the policy asked on the dem
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from typing import Callable
@@ -35,6 +36,10 @@ ROTATION_ONSET_DEG = 10.0
 """A rotation from the start pose past this (degrees) counts as the tool's manoeuvre begun: above
 the few degrees a policy drifts by while translating, below a pour's or a scoop's tens. (Where a
 6D task starts the tool tilted, as PourWater-6D does, undoing that tilt can pass it first.)"""
+
+
+DRIVERS = ("policy", "demonstrator")
+"""Who drives the two episodes of each seed, in the order they run and are reported."""
 
 
 def rotation_from(start: np.ndarray, rot: np.ndarray) -> np.ndarray:
@@ -92,29 +97,25 @@ def trace(checkpoint_path: str, episodes: int | None = None, seed: int | None = 
             raise ValueError(f"the env {type(env.unwrapped).__name__} has no demonstrator() to compare with")
         policy = policy_for_env(payload, env)
         seeds = eval_seeds(cfg, episodes, seed)
-        drivers = {"policy": lambda obs, info: policy.act(obs), "demonstrator": None}
-        rows, sink = [], open(out, "w") if out else None
-        try:
+        rows = []
+        with open(out, "w") if out else contextlib.nullcontext() as sink:
             for s in seeds:
                 row = {"seed": s}
-                for who, act in drivers.items():
-                    records = run_traced(env, act or demonstrator(), s, cfg.eval.max_steps)
+                for who, act in zip(DRIVERS, (lambda obs, info: policy.act(obs), demonstrator())):
+                    records = run_traced(env, act, s, cfg.eval.max_steps)
                     row[who] = summarize(records)
                     if progress is not None:
                         progress()
                     for r in records if sink else ():
                         sink.write(json.dumps({"who": who, "seed": s, **r}) + "\n")
-                row["final_pivot_gap_m"] = float(np.linalg.norm(np.subtract(row["policy"]["final_pivot"],
-                                                                            row["demonstrator"]["final_pivot"])))
+                gap = np.subtract(row["policy"]["final_pivot"], row["demonstrator"]["final_pivot"])
+                row["final_pivot_gap_m"] = float(np.linalg.norm(gap))
                 rows.append(row)
-        finally:
-            if sink:
-                sink.close()
     finally:
         env.close()
     return {"checkpoint": payload["path"], "task": payload["task"], "method": payload.get("method"),
             "task_overrides": overrides, "rotation_onset_deg": ROTATION_ONSET_DEG, "episodes": rows,
-            "success": {who: float(np.mean([r[who]["success"] for r in rows])) for who in drivers},
+            "success": {who: float(np.mean([r[who]["success"] for r in rows])) for who in DRIVERS},
             **({"steps_file": out} if out else {})}
 
 
@@ -129,7 +130,7 @@ def format_table(result: dict) -> str:
              f"{'seed':>7} {'who':>12} {'ok':>3} {'best_r':>7} {'pivot max x/y/z (m)':>21} "
              f"{'final pivot x/y/z (m)':>21} {'rot_max':>7} {'onset':>5}"]
     for row in result["episodes"]:
-        for who in ("policy", "demonstrator"):
+        for who in DRIVERS:
             e = row[who]
             onset = "-" if e["rotation_onset_step"] is None else str(e["rotation_onset_step"])
             lines.append(f"{row['seed']:>7} {who:>12} {'yes' if e['success'] else 'no':>3} {e['best_reward']:7.3f} "
