@@ -29,14 +29,12 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from fluidsim.configtools import expand_dotted
-
 from .checkpoint import load_raw, policy_from_payload
 from .cli import run_and_report
 from .config import config_from_dict
 from .data import ACTION_LABELS
 from .policies import TaskSpec
-from .rollout import make_env, spec_field
+from .rollout import run_env, spec_field
 
 ACTION_NAMES = ("dx", "dy", "dz", "rx", "ry", "rz")
 """The 6-vector action convention (docs/interfaces.md): translation then rotation vector."""
@@ -142,7 +140,7 @@ def action_fit(checkpoint_path: str, data: str | None = None, episodes: int | No
     if data is not None:
         pairs = _dataset_pairs(data, spec, label_key, episodes, lo, hi)
     else:
-        env = make_env(cfg.eval.env_factory, spec.task, expand_dotted(cfg.data.task_overrides or {}))
+        env, _ = run_env(spec.task, cfg)
         info = env.unwrapped.spec_info
         env_dims = [int(d) for d in spec_field(info, "action_dims")]
         if env_dims != list(spec.action_dims):

@@ -22,7 +22,7 @@ import json
 import os
 import sys
 
-from fluidsim.configtools import expand_dotted, merge, parse_overrides
+from fluidsim.configtools import parse_overrides
 from tasks.video import CaptionRecorder, write_video
 
 from .checkpoint import load_raw, policy_from_payload
@@ -30,19 +30,18 @@ from .cli import add_rollout_arguments
 from .config import config_from_dict
 from .perf import tune_malloc
 from .policies import TaskSpec
-from .rollout import make_env, run_episodes, spec_field, success_rate
+from .rollout import run_env, run_episodes, spec_field, success_rate
 
 DEFAULT_VIDEO_FPS = 10.0   # frames per second of a video when the env's metadata names no render_fps
 
 
 def open_run_env(checkpoint_path: str, task_overrides: dict | None = None, **extra):
-    """The checkpoint's payload and config and the run's env (its `data.task_overrides` with
-    `task_overrides` merged over them, nested task options; `extra` goes to the env factory, e.g.
-    render_mode) -> (payload, cfg, env, the overrides the env was made with)."""
+    """The checkpoint's payload and config and its run's env (`run_env`) -> (payload, cfg, env,
+    the overrides the env was made with)."""
     payload = load_raw(checkpoint_path)
     cfg = config_from_dict(payload["config"])
-    overrides = merge(expand_dotted(cfg.data.task_overrides or {}), task_overrides or {}, strict=False)
-    return payload, cfg, make_env(cfg.eval.env_factory, payload["task"], overrides, **extra), overrides
+    env, overrides = run_env(payload["task"], cfg, task_overrides, **extra)
+    return payload, cfg, env, overrides
 
 
 def policy_for_env(payload: dict, env):

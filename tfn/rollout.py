@@ -19,6 +19,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from fluidsim.configtools import expand_dotted, merge
+
 
 def _tasks_make(task: str, **kwargs):
     import tasks
@@ -104,6 +106,14 @@ def make_env(factory: str, task: str, overrides: dict | None = None, **extra):
     where its observation has an object-id image)."""
     env = env_factory(factory)(task, **dict(overrides or {}), **extra)
     return ClassSegmentation.wrap_if_needed(env)
+
+
+def run_env(task: str, cfg, task_overrides: dict | None = None, **extra):
+    """The run's env for `task`: its `data.task_overrides` with `task_overrides` (nested task
+    options) merged over them; `extra` goes to the env factory, e.g. render_mode. -> (env, the
+    overrides it was made with)."""
+    overrides = merge(expand_dotted(cfg.data.task_overrides or {}), task_overrides or {}, strict=False)
+    return make_env(cfg.eval.env_factory, task, overrides, **extra), overrides
 
 
 class ClassSegmentation:

@@ -31,6 +31,7 @@ from .cli import add_rollout_arguments, run_and_report
 from .evaluate import eval_seeds, open_run_env, policy_for_env
 from .geometry import so3_log
 from .perf import tune_malloc
+from .rollout import run_episodes
 
 ROTATION_ONSET_DEG = 10.0
 """A rotation from the start pose past this (degrees) counts as the tool's manoeuvre begun: above
@@ -48,24 +49,38 @@ def rotation_from(start: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return so3_log(rel[None])[0].numpy()
 
 
-def run_traced(env, act: Callable, seed: int, max_steps: int = 0) -> list[dict]:
-    """One episode of `act(obs, info) -> action` from `seed`; -> one record per step, the state
-    after it. The pose comes from the observation's `tool_pose` and `pivot` (docs/interfaces.md)."""
-    obs, info = env.reset(seed=int(seed))
-    start = np.asarray(obs["tool_pose"], np.float64)[:3, :3]
-    records, step = [], 0
-    while True:
-        action = np.asarray(act(obs, info), np.float64)
-        obs, reward, terminated, truncated, info = env.step(action)
-        step += 1
+class StepRecorder:
+    """An env wrapper that keeps one record per step of the current episode: the action, the
+    executed action and the state after the step. The pose comes from the observation's
+    `tool_pose` and `pivot` (docs/interfaces.md)."""
+
+    def __init__(self, env):
+        self.env, self.records, self._start = env, [], None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.records, self._start = [], np.asarray(obs["tool_pose"], np.float64)[:3, :3]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
         executed = info.get("action_executed")
-        records.append({"step": step, "action": action.tolist(),
-                        "executed": None if executed is None else np.asarray(executed, np.float64).tolist(),
-                        "pivot": np.asarray(obs["pivot"], np.float64).tolist(),
-                        "rotation": rotation_from(start, np.asarray(obs["tool_pose"])[:3, :3]).tolist(),
-                        "reward": float(reward), "success": bool(info.get("success", False))})
-        if terminated or truncated or (max_steps and step >= max_steps):
-            return records
+        self.records.append({
+            "step": len(self.records) + 1, "action": np.asarray(action, np.float64).tolist(),
+            "executed": None if executed is None else np.asarray(executed, np.float64).tolist(),
+            "pivot": np.asarray(obs["pivot"], np.float64).tolist(),
+            "rotation": rotation_from(self._start, np.asarray(obs["tool_pose"])[:3, :3]).tolist(),
+            "reward": float(reward), "success": bool(info.get("success", False))})
+        return obs, reward, terminated, truncated, info
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+
+def run_traced(env: StepRecorder, act: Callable, seed: int, max_steps: int = 0) -> list[dict]:
+    """One episode of `act(obs, info) -> action` from `seed` (`run_episodes`); -> its records."""
+    run_episodes(env, act, [seed], max_steps)
+    return env.records
 
 
 def summarize(records: list[dict]) -> dict:
@@ -97,12 +112,13 @@ def trace(checkpoint_path: str, episodes: int | None = None, seed: int | None = 
             raise ValueError(f"the env {type(env.unwrapped).__name__} has no demonstrator() to compare with")
         policy = policy_for_env(payload, env)
         seeds = eval_seeds(cfg, episodes, seed)
+        recorder = StepRecorder(env)
         rows = []
         with open(out, "w") if out else contextlib.nullcontext() as sink:
             for s in seeds:
                 row = {"seed": s}
                 for who, act in zip(DRIVERS, (lambda obs, info: policy.act(obs), demonstrator())):
-                    records = run_traced(env, act, s, cfg.eval.max_steps)
+                    records = run_traced(recorder, act, s, cfg.eval.max_steps)
                     row[who] = summarize(records)
                     if progress is not None:
                         progress()
