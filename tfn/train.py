@@ -35,7 +35,7 @@ from .hardware import cpu_model
 from .provenance import code_version
 from .policies import TaskSpec, build_policy
 from .perf import tune_malloc
-from .rollout import generator, make_env, run_episodes, spec_field, success_rate
+from .rollout import generator, run_env, run_episodes, spec_field, success_rate
 
 
 def ensure_dataset(cfg: Config):
@@ -169,7 +169,7 @@ def check_run_dir_config(run_dir: str, config_dict: dict) -> None:
 def open_eval_env(cfg: Config, spec: TaskSpec, demos):
     """The evaluation env of `cfg`, checked against the dataset it was trained on (same classes,
     action dims and observation settings)."""
-    env = make_env(cfg.eval.env_factory, cfg.task, cfg.data.task_overrides)
+    env, _ = run_env(cfg.task, cfg)
     info = env.unwrapped.spec_info
     names, dims = list(spec_field(info, "class_names")), [int(d) for d in spec_field(info, "action_dims")]
     if names != spec.class_names or dims != spec.action_dims:

@@ -151,10 +151,10 @@ class PolicyRollout:
     def __init__(self, path: str, seed: int | None):
         payload = load_payload(path)
         from tfn.config import config_from_dict
-        from tfn.rollout import make_env, spec_field
+        from tfn.rollout import run_env, spec_field
         cfg = config_from_dict(payload["config"])
         try:
-            self.env = make_env(cfg.eval.env_factory, payload["task"], cfg.data.task_overrides)
+            self.env, _ = run_env(payload["task"], cfg)
         except (KeyError, ImportError, ValueError) as e:
             raise FlowvizError(f"{payload['path']}: cannot make the env of task {payload['task']!r} with "
                                f"{cfg.eval.env_factory!r} ({e.args[0] if e.args else e}); pass a checkpoint "
