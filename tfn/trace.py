@@ -74,6 +74,8 @@ class StepRecorder:
         return obs, reward, terminated, truncated, info
 
     def __getattr__(self, name):
+        if name == "env":        # not yet set (copy, unpickling): no recursion through __getattr__
+            raise AttributeError(name)
         return getattr(self.env, name)
 
 
