@@ -14,6 +14,7 @@ policy:
   radius2: 0.4
   ratio1: 0.5
   ratio2: 0.25
+  neighbor_selection: nearest
   skip_connections: true
   dropout: 0.5
   target_scale: 250.0
@@ -36,6 +37,8 @@ train:
   lr: 0.0001
   seed: 0
   cache_plans: true
+  resample_points: false
+  action_labels: executed
   compile: false
   threads: 0
   device: cpu
@@ -47,3 +50,4 @@ eval:
   env_factory: tasks
   normalize: true
   max_steps: 0
+  background: true
