@@ -81,12 +81,14 @@ def interrupt_after_epoch(monkeypatch, epoch: int):
     return original
 
 
-@pytest.mark.parametrize("resample", [False, True])
-def test_resume_reaches_the_same_result(tmp_path, monkeypatch, resample):
+@pytest.mark.parametrize("train", [{}, {"resample_points": True}, {"lr_schedule": "cosine", "warmup_steps": 2}],
+                         ids=["fixed", "resample", "cosine"])
+def test_resume_reaches_the_same_result(tmp_path, monkeypatch, train):
     """Killed after epoch 2 of 3 then rerun == uninterrupted run (bitwise: same ops, same RNG states),
-    with the clouds' subsamples fixed or drawn anew every epoch (the fake clouds have 71 points)."""
-    tfn_train.main(["--config", _config(tmp_path, "full", epochs=3, resample_points=resample)])
-    cfg_path = _config(tmp_path, "killed", epochs=3, resample_points=resample)
+    with the clouds' subsamples fixed or drawn anew every epoch (the fake clouds have 71 points), and
+    under a learning-rate schedule (its rate follows the step count, not a state to restore)."""
+    tfn_train.main(["--config", _config(tmp_path, "full", epochs=3, **train)])
+    cfg_path = _config(tmp_path, "killed", epochs=3, **train)
     original = interrupt_after_epoch(monkeypatch, 2)
     with pytest.raises(KeyboardInterrupt):
         tfn_train.main(["--config", cfg_path])
@@ -103,8 +105,43 @@ def test_resume_reaches_the_same_result(tmp_path, monkeypatch, resample):
     assert epochs == [1, 1, 2, 2, 3, 3]
 
 
+def test_learning_rate_schedules():
+    """Constant keeps lr; the warm-up ramps linearly to it; cosine falls from it to near zero at
+    the run's last step, through lr / 2 halfway along the steps after the warm-up."""
+    from tfn.schedule import learning_rate
+    assert [learning_rate(1e-3, s, 10) for s in (0, 5, 9)] == [1e-3] * 3
+    assert [learning_rate(1e-3, s, 10, "constant", 4) for s in range(5)] == pytest.approx(
+        [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3])
+    rates = [learning_rate(1e-3, s, 104, "cosine", 4) for s in range(104)]
+    assert rates[3] == pytest.approx(1e-3) and rates[4] == pytest.approx(1e-3)
+    assert rates[54] == pytest.approx(5e-4)
+    assert 0 < rates[-1] < 1e-6 and all(a >= b for a, b in zip(rates[4:], rates[5:]))
+    with pytest.raises(ValueError, match="step 10 outside the run's 10 steps"):
+        learning_rate(1e-3, 10, 10)
+
+
+def test_training_runs_at_the_scheduled_rate(tmp_path):
+    """The optimizer takes each step at the schedule's rate: every epoch's metrics record the rate
+    of its last step, and a warm-up as long as the run is refused with the step count."""
+    from tfn.schedule import learning_rate
+    tfn_train.main(["--config", _config(tmp_path, epochs=2, lr=1e-3, lr_schedule="cosine", warmup_steps=3)])
+    records = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    samples = json.loads((tmp_path / "run" / "summary.json").read_text())["train_samples"]
+    steps_per_epoch = -(-samples // 16)             # batches of 16
+    total = 2 * steps_per_epoch
+    last = learning_rate(1e-3, total - 1, total, "cosine", 3)
+    assert [r["lr"] for r in records if r["kind"] == "train"] == pytest.approx(
+        [learning_rate(1e-3, steps_per_epoch - 1, total, "cosine", 3), last])
+    optimizer = checkpoint.load_raw(str(tmp_path / "run" / "latest.pt"))["optimizer"]
+    assert [g["lr"] for g in optimizer["param_groups"]] == pytest.approx([last] * len(optimizer["param_groups"]))
+    with pytest.raises(ValueError, match=f"train.warmup_steps {total} is not shorter than the run.*{total} optimizer steps"):
+        tfn_train.main(["--config", _config(tmp_path, "long", epochs=2, warmup_steps=total)])
+
+
 @pytest.mark.parametrize("override, message", [
     ("train.epoch=3", "unknown config key 'train.epoch'.*epochs"),
+    ("train.lr_schedule=linear", "'train.lr_schedule' must be one of \\['constant', 'cosine'\\], got 'linear'"),
+    ("train.warmup_steps=-1", "'train.warmup_steps' must be at least 0, got -1"),
     ("polcy.dropout=0", "unknown config key 'polcy'"),
     ("train.epochs=many", "must be int"),
     ("train.epochs", "key=value"),

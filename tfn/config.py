@@ -18,6 +18,7 @@ from .hardware import PRECISIONS
 from .pointops import NEIGHBOR_SELECTIONS
 from .policies import PolicyConfig, image_channels
 from .rollout import check_registry_name
+from .schedule import SCHEDULES
 
 
 @dataclass
@@ -33,7 +34,9 @@ class DataConfig:
 class TrainConfig:
     epochs: int = 500
     batch_size: int = 24
-    lr: float = 1e-4                     # Adam
+    lr: float = 1e-4                     # Adam; the peak rate under a schedule
+    lr_schedule: str = "constant"        # "constant" or "cosine" (to zero over the run; tfn.schedule)
+    warmup_steps: int = 0                # optimizer steps of a linear ramp up to lr first
     seed: int = 0
     cache_plans: bool = True             # cache sampling/neighbour indices per sample (same result)
     resample_points: bool = False        # a new subsample of each cloud over policy.max_points every epoch
@@ -76,7 +79,7 @@ RANGES = {
     "policy.image_size": (15, 4096),
     "data.num_demos": (1, None), "data.generate_seed": (0, None),
     "train.epochs": (1, None), "train.batch_size": (1, None), "train.lr": (1e-12, 10.0), "train.seed": (0, None),
-    "train.threads": (0, 4096),
+    "train.warmup_steps": (0, None), "train.threads": (0, 4096),
     "eval.every_epochs": (1, None), "eval.episodes": (0, None), "eval.seed_start": (0, None),
     "eval.max_steps": (0, None),
 }
@@ -118,6 +121,9 @@ def config_from_dict(values: dict) -> Config:
     if cfg.policy.neighbor_selection not in NEIGHBOR_SELECTIONS:
         raise ValueError(f"config key 'policy.neighbor_selection' must be one of {list(NEIGHBOR_SELECTIONS)}, "
                          f"got {cfg.policy.neighbor_selection!r}")
+    if cfg.train.lr_schedule not in SCHEDULES:
+        raise ValueError(f"config key 'train.lr_schedule' must be one of {list(SCHEDULES)}, "
+                         f"got {cfg.train.lr_schedule!r}")
     if cfg.train.action_labels not in ACTION_LABELS:
         raise ValueError(f"config key 'train.action_labels' must be one of {list(ACTION_LABELS)}, "
                          f"got {cfg.train.action_labels!r}")

@@ -36,6 +36,7 @@ from .provenance import code_version
 from .policies import TaskSpec, build_policy
 from .perf import tune_malloc
 from .rollout import generator, run_env, run_episodes, spec_field, success_rate
+from .schedule import learning_rate
 
 
 def ensure_dataset(cfg: Config):
@@ -242,6 +243,11 @@ class Workspace:
                                    cfg.policy.hierarchy if cache_plans else None, self.policy.segmentation,
                                    episodes=range(cfg.data.num_demos), resample=cfg.train.resample_points,
                                    action_labels=cfg.train.action_labels)
+        self.total_steps = cfg.train.epochs * math.ceil(len(self.dataset) / cfg.train.batch_size)
+        if cfg.train.warmup_steps >= self.total_steps:
+            raise ValueError(f"train.warmup_steps {cfg.train.warmup_steps} is not shorter than the run: "
+                             f"{cfg.train.epochs} epochs of {len(self.dataset)} samples in batches of "
+                             f"{cfg.train.batch_size} are {self.total_steps} optimizer steps")
         self.eval_seeds = evaluation_seeds(cfg)
         overlap = set(self.eval_seeds) & set(self.demos.seeds[:cfg.data.num_demos])
         if overlap:
@@ -386,21 +392,25 @@ class Workspace:
         self.dataset.set_epoch(self.epoch)
         order = torch.randperm(len(self.dataset), generator=gen).tolist()
         batches = [order[i:i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+        first_step = self.epoch * len(batches)
         if cfg.progress:
             from tqdm import tqdm
             batches = tqdm(batches, desc=f"epoch {self.epoch + 1}/{cfg.epochs}", leave=False)
         sums: dict[str, float] = {}
-        for ids in batches:
+        for step, ids in enumerate(batches, start=first_step):
             batch = collate([self.dataset[i] for i in ids])
             if self.device.type != "cpu":
                 batch = to_device(batch, self.device)
             loss, metrics = self.policy.compute_loss(batch)
+            lr = learning_rate(cfg.lr, step, self.total_steps, cfg.lr_schedule, cfg.warmup_steps)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(ids)
-        return {k: v / len(self.dataset) for k, v in sums.items()}
+        return {**{k: v / len(self.dataset) for k, v in sums.items()}, "lr": lr}
 
     def run(self) -> dict:
         cfg = self.cfg

@@ -19,7 +19,7 @@ from collections import OrderedDict
 
 import numpy as np
 
-NOT_LOSSES = {"epoch", "kind", "time_s", "degenerate", "episodes"}
+NOT_LOSSES = {"epoch", "kind", "time_s", "degenerate", "episodes", "lr"}
 
 
 class PlotError(Exception):
