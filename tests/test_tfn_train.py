@@ -136,6 +136,8 @@ def test_training_runs_at_the_scheduled_rate(tmp_path):
     assert [g["lr"] for g in optimizer["param_groups"]] == pytest.approx([last] * len(optimizer["param_groups"]))
     with pytest.raises(ValueError, match=f"train.warmup_steps {total} is not shorter than the run.*{total} optimizer steps"):
         tfn_train.main(["--config", _config(tmp_path, "long", epochs=2, warmup_steps=total)])
+    # the refused run left nothing in the way: the same run directory takes the corrected config
+    assert tfn_train.main(["--config", _config(tmp_path, "long", epochs=2, warmup_steps=total - 1)]) == 0
 
 
 @pytest.mark.parametrize("override, message", [
