@@ -35,8 +35,11 @@ class FloatingBall:
         self.hi = ti.Vector(list(domain_hi))
 
     def set(self, active: bool, radius: float = 0.0, mass: float = 0.0, center=(0, 0, 0), velocity=(0, 0, 0),
-            kernel_radius: float = 0.033):
-        table = curvature_table(radius, kernel_radius, self.table_size) if active else np.ones(self.table_size, np.float32)
+            kernel_radius: float = 0.033, kernel: str = "poly6"):
+        """The ball's state; `kernel`: the density kernel its ghost fluid's curvature table is for
+        ("poly6": PBF's, "spiky": WCSPH's)."""
+        table = (curvature_table(radius, kernel_radius, self.table_size, kernel) if active
+                 else np.ones(self.table_size, np.float32))
         state = np.array([radius, mass, kernel_radius, *center, *velocity], np.float32)
         self._write_state(int(active), state, table, int(active))
 
@@ -125,15 +128,18 @@ class FloatingBall:
             self.center[None] += dv * dt  # solids are resolved in the next `predict`
 
 
-def curvature_table(radius: float, h: float, size: int) -> np.ndarray:
+def curvature_table(radius: float, h: float, size: int, kernel: str = "poly6") -> np.ndarray:
     """(ghost density of a ball of `radius`) / (of a half-space) at distances d = 0..h from the surface.
 
-    Both are continuum integrals of the poly6 kernel over the solid: for a point at distance D from
-    the ball's centre, the kernel shell of radius rho overlaps the ball in a cap of area
-    2 pi rho^2 (1 - cos theta), cos theta = (D^2 + rho^2 - R^2) / (2 D rho).
+    Both are continuum integrals of the kernel ("poly6" or "spiky") over the solid: for a point at
+    distance D from the ball's centre, the kernel shell of radius rho overlaps the ball in a cap of
+    area 2 pi rho^2 (1 - cos theta), cos theta = (D^2 + rho^2 - R^2) / (2 D rho).
     """
+    if kernel not in ("poly6", "spiky"):
+        raise ValueError(f"curvature_table: kernel must be 'poly6' or 'spiky', got {kernel!r}")
     rho = np.linspace(0.0, h, 401)[1:]
-    w = (h * h - rho * rho) ** 3  # poly6 up to its constant
+    # the kernel up to its constant
+    w = (h * h - rho * rho) ** 3 if kernel == "poly6" else (h - rho) ** 3
     out = np.ones(size, np.float32)
     for i, d in enumerate(np.linspace(0.0, h, size)):
         dist = radius + d

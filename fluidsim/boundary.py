@@ -1,6 +1,6 @@
 """How fluid particles see solids (the tools, the floating ball, the floor and the world box's walls).
 
-Two models, both per particle and in Taichi, for the stages of `fluidsim.pbf`:
+Two models, both per particle and in Taichi, for the stages of `fluidsim.pbf` and `fluidsim.wcsph`:
 
 - **Ghost-fluid density** (`density`): a solid contributes to a nearby particle's density as a
   half-space of ghost fluid at rest spacing behind its surface would (`ghost_density`), so the
@@ -59,27 +59,39 @@ class Boundary:
 
     # --- solids as ghost fluid ------------------------------------------------------------------
     @ti.func
-    def ghost_density(self, dist):
+    def ghost_density(self, dist, spiky: ti.template()):
         """Density (and its derivative along the outward normal) that a half-space of ghost fluid
         behind a solid surface at distance `dist` gives: lattice planes at (k + 1/2) spacing behind
-        the surface, each plane integrated analytically: P(z) = pi c6 (h^2 - z^2)^4 / (4 s^2)."""
+        the surface, each plane integrated analytically. Poly6 density (PBF): P(z) = pi c6 (h^2 -
+        z^2)^4 / (4 s^2). With `spiky` (the spiky kernel's density, `fluidsim.wcsph`): P(z) =
+        30 / (h^6 s^2) (h u^4 / 4 - u^5 / 5), u = h - z. Each is scaled so that planes at every
+        spacing sum to that kernel's lattice rest density."""
         h = self.k["h"][None]
         s = self.k["spacing"][None]
         c = self.k["poly6"][None] * 3.14159265 / (s * s) * self.k["boundary_scale"][None]
+        if ti.static(spiky):
+            c = self.k["spiky_planes"][None]
         rho, drho = 0.0, 0.0
         for k in range(3):  # a runtime loop: one copy of the code at each of the callers
             z = ti.max(dist, 0.0) + (k + 0.5) * s
             if z < h:
-                a = h * h - z * z
-                rho += 0.25 * c * a * a * a * a
-                drho += -2.0 * c * z * a * a * a
+                if ti.static(spiky):
+                    u = h - z
+                    u3 = u * u * u
+                    rho += c * u3 * u * (0.25 * h - 0.2 * u)
+                    drho += -c * u3 * z
+                else:
+                    a = h * h - z * z
+                    rho += 0.25 * c * a * a * a * a
+                    drho += -2.0 * c * z * a * a * a
         return rho, drho
 
     @ti.func
-    def density(self, i, p):
+    def density(self, i, p, spiky: ti.template()):
         """Ghost density (1/m^3) at particle i's position p from every tool, the ball, the floor and
         the box walls, with its gradient (all solids, and the ball's share kept apart for the two-way
-        coupling). Records a bound on the tools' distances in `tool_gap`."""
+        coupling). Records a bound on the tools' distances in `tool_gap`. `spiky`: of the spiky
+        kernel's density (`ghost_density`)."""
         h = self.k["h"][None]
         rho = 0.0
         grad = vec3(0.0, 0.0, 0.0)
@@ -98,7 +110,7 @@ class Boundary:
                 mesh = self.shapes.kind[k] == KIND_MESH
                 gap = ti.min(gap, (d - clearance) / MESH_LIPSCHITZ + clearance if mesh else d)
                 if d < h:
-                    r, dr = self.ghost_density(d)
+                    r, dr = self.ghost_density(d, spiky)
                     rho += r
                     grad += dr * nrm
         self.tool_gap[i] = gap
@@ -107,7 +119,7 @@ class Boundary:
             dist = length(off)
             d = dist - self.ball.radius[None]
             if d < h and dist > 1e-9:
-                r, dr = self.ghost_density(d)
+                r, dr = self.ghost_density(d, spiky)
                 f, df = self.ball.curvature_factor(d)
                 rho += f * r
                 grad_ball = (f * dr + df * r) * off / dist
@@ -119,7 +131,7 @@ class Boundary:
                 lower = wall % 2 == 0
                 d = p[a] - lo[a] if lower else hi[a] - p[a]
                 if d < h:
-                    r, dr = self.ghost_density(d)
+                    r, dr = self.ghost_density(d, spiky)
                     rho += r
                     grad[a] += dr if lower else -dr
         return rho, grad, grad_ball

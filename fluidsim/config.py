@@ -16,6 +16,12 @@ import numpy as np
 from .configtools import build
 
 
+WCSPH_CFL = 0.4
+"""Largest substep_dt x sound_speed / spacing the WCSPH solver accepts (an acoustic Courant
+number; 0.34 at its defaults with 32 substeps)."""
+
+SOLVERS = ("pbf", "wcsph")
+
 KERNEL_RADIUS_FACTOR_MAX = 3.5
 """Largest kernel_radius_factor the ghost-fluid density is exact for: it sums the lattice planes at
 (k + 1/2) spacings behind a surface for k = 0, 1, 2 (fluidsim.boundary), all planes within h while
@@ -74,6 +80,20 @@ class SimConfig:
     compression. 0.5 with overrelaxation 1.0 cuts the motion of water at rest by about a third
     at the same density and dam break; above ~0.6 the water overshoots and jitters more
     (docs/validation/README.md)."""
+    solver: str = "pbf"
+    """The fluid solver: "pbf" (Position Based Fluids, `fluidsim.pbf`; the tasks') or "wcsph"
+    (weakly compressible SPH in conservative form, `fluidsim.wcsph`: one explicit step per
+    substep, so it needs about 30 substeps per inner step; see sound_speed)."""
+    sound_speed: float = 20.0
+    """WCSPH only: the numerical sound speed c (m/s) of p = rho0 c^2 max(rho/rho0 - 1, 0). Water
+    h deep is compressed by about g h / c^2 at its floor (0.5% for 0.2 m at 20 m/s); the substep
+    must satisfy substep_dt <= WCSPH_CFL x spacing / c."""
+    artificial_viscosity: float = 0.03
+    """WCSPH only: Monaghan's artificial viscosity alpha (no unit), on approaching pairs."""
+    bulk_viscosity: float = 0.3
+    """WCSPH only: kinematic bulk viscosity (m^2/s), a pressure -rho0 zeta div(v) where the water
+    is compressed: it damps the column's acoustic modes (which a weakly compressible fluid has and
+    water, far stiffer, has at inaudible amplitude), not the flow, which is divergence-free."""
     collision_distance_factor: float = 0.5
     """Particles are kept this many spacings away from solid surfaces."""
     friction_rate: float = 0.0
@@ -140,6 +160,25 @@ class SimConfig:
             raise ValueError(f"SimConfig.overrelaxation must lie in (0, 2), got {self.overrelaxation!r}")
         if not (isinstance(self.warm_start, (int, float)) and 0.0 <= self.warm_start <= 1.0):
             raise ValueError(f"SimConfig.warm_start must lie in [0, 1], got {self.warm_start!r}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"SimConfig.solver must be one of {', '.join(SOLVERS)}; got {self.solver!r}")
+        for name in ("sound_speed",):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"SimConfig.{name} must be a positive finite number, got {value!r}")
+        for name in ("artificial_viscosity", "bulk_viscosity"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"SimConfig.{name} must be a non-negative finite number, got {value!r}")
+        if self.solver == "wcsph":
+            courant = self.dt / self.substeps * self.sound_speed / self.spacing
+            if courant > WCSPH_CFL:
+                need = math.ceil(self.dt * self.sound_speed / (WCSPH_CFL * self.spacing))
+                raise ValueError(f"SimConfig: solver 'wcsph' takes one explicit step per substep, and "
+                                 f"substep_dt x sound_speed / spacing = {courant:.3g} exceeds its limit "
+                                 f"{WCSPH_CFL} (sound crosses more of a spacing per step than is stable): "
+                                 f"set substeps >= {need} for dt = {self.dt} s, sound_speed = {self.sound_speed} "
+                                 f"m/s and spacing = {self.spacing} m")
         if not (0.0 <= self.restitution <= 1.0):
             raise ValueError(f"SimConfig.restitution must lie in [0, 1], got {self.restitution!r}")
         if self.arch not in ("cpu", "cuda", "gpu", "vulkan", "metal"):
@@ -166,7 +205,8 @@ class SimConfig:
     EXECUTION_ONLY = ("arch", "serial_max_particles")
     """Fields that choose where and how the kernels run, not what they compute."""
 
-    OPTIONAL_PHYSICS = {"warm_start": 0.0}
+    OPTIONAL_PHYSICS = {"warm_start": 0.0, "solver": "pbf", "sound_speed": 20.0, "artificial_viscosity": 0.03,
+                        "bulk_viscosity": 0.3}
     """Solver options added after datasets began to record every field, each with the value at
     which the solver computes what it did before the option existed."""
 
@@ -209,6 +249,11 @@ def poly6(r2: np.ndarray, h: float) -> np.ndarray:
     return 315.0 / (64.0 * math.pi * h ** 9) * out
 
 
+def spiky(r: np.ndarray, h: float) -> np.ndarray:
+    """Spiky kernel W(r) = 15/(pi h^6) (h - r)^3 for r < h (1/m^3); numpy reference."""
+    return np.where(r < h, 15.0 / (math.pi * h ** 6) * np.maximum(h - r, 0.0) ** 3, 0.0)
+
+
 def spiky_grad_norm(r: np.ndarray, h: float) -> np.ndarray:
     """|grad W_spiky(r)| = 45/(pi h^6) (h - r)^2 for 0 < r < h (1/m^4); numpy reference."""
     return np.where((r > 0) & (r < h), 45.0 / (math.pi * h ** 6) * (h - r) ** 2, 0.0)
@@ -222,6 +267,9 @@ class DerivedConstants:
         the solver works with number density, so the constraint is C = rho / rest_density - 1).
     lattice_grad_sq: sum_k |grad_k C|^2 for a particle inside that lattice (1/m^2): the scale of
         the PBF denominator. epsilon = relaxation x it; s_corr strength = scorr_k / it (m^2).
+    boundary_scale: the poly6 ghost planes' scale (`Boundary.ghost_density`, no unit).
+    rest_density_spiky, spiky_planes: the spiky kernel's lattice rest density (1/m^3) and its
+        ghost planes' constant (1/m^8), for the WCSPH solver (`fluidsim.wcsph`).
     """
 
     kernel_radius: float
@@ -231,6 +279,8 @@ class DerivedConstants:
     scorr_strength: float
     scorr_w_dq: float
     boundary_scale: float
+    rest_density_spiky: float
+    spiky_planes: float
 
     @classmethod
     def from_config(cls, cfg: SimConfig) -> "DerivedConstants":
@@ -252,7 +302,15 @@ class DerivedConstants:
         planes = np.where(np.abs(z) < h, math.pi * 315.0 / (64.0 * math.pi * h ** 9) * (h * h - z * z) ** 4
                           / (4.0 * s * s), 0.0)
         boundary_scale = rest_density / float(planes.sum())
+        # The same for the spiky kernel's density (the WCSPH solver's): its lattice sum, and the
+        # constant of its plane integral 30 / (h^6 s^2) (h u^4 / 4 - u^5 / 5), u = h - |z|, scaled
+        # so that planes at every spacing sum to that rest density.
+        rest_density_spiky = float(np.sum(spiky(r, h)))
+        u = np.maximum(h - np.abs(z), 0.0)
+        spiky_planes = 30.0 / (h ** 6 * s * s)
+        spiky_planes *= rest_density_spiky / float(np.sum(spiky_planes * (h * u ** 4 / 4 - u ** 5 / 5)))
         return cls(kernel_radius=h, rest_density=rest_density, lattice_grad_sq=lattice_grad_sq,
                    epsilon=cfg.relaxation * lattice_grad_sq,
                    scorr_strength=cfg.scorr_k / lattice_grad_sq, scorr_w_dq=w_dq,
-                   boundary_scale=boundary_scale)
+                   boundary_scale=boundary_scale, rest_density_spiky=rest_density_spiky,
+                   spiky_planes=spiky_planes)

@@ -35,6 +35,7 @@ from .config import SimConfig
 from .launch import FastKernel
 from .neighbors import CPU_PAD_WIDTH, NeighborGrid
 from .sdf import ShapeTable, cross, dot, length, vec3
+from .wcsph import WCSPHStages
 
 SCORR_N_BITS = 4
 """s_corr exponents up to 2**SCORR_N_BITS - 1 (SimConfig checks it)."""
@@ -102,6 +103,7 @@ class PBFSolver:
         self._solver_iteration = FastKernel(self.solver_iteration, cpu)
         self._vorticity_and_xsph_viscosity = FastKernel(self.vorticity_and_xsph_viscosity, cpu)
         self._sort_particles = FastKernel(self.sort_particles, cpu)
+        self.wcsph = WCSPHStages(self)  # SimConfig.solver = "wcsph": the same fields, its own stages
         # One attribute for `substep`: every attribute read on a data-oriented object goes through
         # Taichi's __getattribute__, a Python call per read.
         self._substep_kernels = (self._predict_and_find_neighbours, self._apply_warm_start,
@@ -109,7 +111,8 @@ class PBFSolver:
 
     CONSTANTS = ("h", "rest_density", "epsilon", "scorr_k", "scorr_w_dq", "clearance", "friction",
                  "restitution", "xsph", "vorticity", "cohesion", "spacing", "unilateral", "poly6", "spiky",
-                 "boundary_scale", "overrelaxation", "warm_start")
+                 "boundary_scale", "overrelaxation", "warm_start", "spiky_density", "rest_density_spiky",
+                 "spiky_planes", "sound_speed2", "viscosity_alpha_c", "bulk_viscosity")
     """The runtime constants in `self.k` (0-d f32 fields), in the order `_write_constants` takes."""
 
     @ti.kernel
@@ -135,7 +138,11 @@ class PBFSolver:
                       vorticity=cfg.vorticity_epsilon, cohesion=cfg.cohesion, spacing=cfg.spacing,
                       unilateral=float(cfg.unilateral_density), poly6=315.0 / (64.0 * math.pi * h ** 9),
                       spiky=-45.0 / (math.pi * h ** 6), boundary_scale=d.boundary_scale,
-                      overrelaxation=cfg.overrelaxation, warm_start=cfg.warm_start)
+                      overrelaxation=cfg.overrelaxation, warm_start=cfg.warm_start,
+                      spiky_density=15.0 / (math.pi * h ** 6), rest_density_spiky=d.rest_density_spiky,
+                      spiky_planes=d.spiky_planes, sound_speed2=cfg.sound_speed ** 2,
+                      viscosity_alpha_c=cfg.artificial_viscosity * cfg.sound_speed,
+                      bulk_viscosity=cfg.bulk_viscosity)
         assert set(values) == set(self.CONSTANTS)
         self._write_constants(np.array([values[name] for name in self.CONSTANTS], np.float32), self._far)
 
@@ -194,7 +201,7 @@ class PBFSolver:
                 rho += w
                 grad_i += g
                 sum_sq += dot(g, g)
-            rho_b, grad_b, grad_ball = self.boundary.density(i, pi)
+            rho_b, grad_b, grad_ball = self.boundary.density(i, pi, False)
             rho += rho_b
             grad_i += grad_b  # ghosts do not move: they add to grad_i only
             self.boundary_grad[i] = grad_b
@@ -273,7 +280,7 @@ class PBFSolver:
             self.lam_total[i] = carried
         ti.loop_config(serialize=serial)
         for i in range(n):
-            rho_b, grad_b, grad_ball = self.boundary.density(i, self.pred[0, i])
+            rho_b, grad_b, grad_ball = self.boundary.density(i, self.pred[0, i], False)
             self.pred[1, i] = self.corrected_position(i, 0, self.lam[i], grad_b, grad_ball, inv_rho0, 0.0, 1.0,
                                                       h, h2, c6, cs, 0)
 
@@ -423,7 +430,8 @@ class PBFSolver:
         self._sort_particles(n)
 
     def substep(self, n: int, cfg: SimConfig) -> None:
-        """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set).
+        """One PBF substep of cfg.substep_dt for the first n particles (tool poses already set);
+        with SimConfig.solver "wcsph", a WCSPH step instead (`fluidsim.wcsph`).
 
         Macklin and Mueller 2013, Algorithm 1, in three kernel launches (four with warm start):
         `predict_and_find_neighbours` (apply forces and predict position, with collision response;
@@ -437,6 +445,9 @@ class PBFSolver:
         vorticity confinement. The predicted positions alternate between two buffers (pred rows 0
         and 1) from one iteration to the next.
         """
+        if cfg.solver == "wcsph":
+            self.wcsph.substep(n, cfg)
+            return
         dt = cfg.substep_dt
         (predict_and_find_neighbours, apply_warm_start, solver_iteration,
          vorticity_and_xsph_viscosity) = self._substep_kernels

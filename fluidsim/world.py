@@ -171,7 +171,8 @@ class World:
         if c.shape != (3,) or not np.all(np.isfinite(c)):
             raise ValueError(f"ball center must be 3 finite numbers, got {center!r}")
         mass = density_ratio * self.cfg.water_density * 4.0 / 3.0 * math.pi * radius ** 3
-        self.solver.ball.set(True, radius, mass, c, kernel_radius=self.cfg.kernel_radius)
+        self.solver.ball.set(True, radius, mass, c, kernel_radius=self.cfg.kernel_radius,
+                             kernel="spiky" if self.cfg.solver == "wcsph" else "poly6")
         self.ball_radius, self.ball_density_ratio = float(radius), float(density_ratio)
 
     # --- stepping ------------------------------------------------------------------------------

@@ -30,7 +30,8 @@ def test_bench_suite_ends_with_json(suite, keys):
 
 @pytest.mark.parametrize("item,reason", [("bogus=1", "unknown config key 'SimConfig.bogus'"),
                                          ("warm_start=3", "must lie in [0, 1]"),
-                                         ("warm_start", "must look like key=value")])
+                                         ("warm_start", "must look like key=value"),
+                                         ("solver=wcsph", "set substeps >= 28")])
 def test_bench_sim_refuses_a_bad_override_before_timing(item, reason, capsys):
     from tools.bench import main
 

@@ -128,10 +128,11 @@ def test_interior_density_within_half_a_percent(water_at_rest):
     assert water_at_rest["density_err"] <= 0.005, water_at_rest["density_mean"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 19 goal not met: particles deep in the tank still move at up to "
-                                       "0.12-0.15 m/s after 2 s of settling (never below 0.01 m/s within 4 s)")
+@pytest.mark.xfail(strict=True, reason="issue 19 goal not met by PBF: particles deep in the tank still move at up "
+                                       "to 0.12-0.15 m/s after 2 s of settling (never below 0.01 m/s within 4 s)")
 def test_water_comes_to_rest_within_2_s(water_at_rest):
-    """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on."""
+    """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on. PBF,
+    the tasks' solver, misses it; the WCSPH solver meets it (tests/test_wcsph.py)."""
     r = water_at_rest
     assert r["rest_time_s"] is not None and r["rest_time_s"] <= 2.0, (r["max_speed_at_settle"], r["max_speed_end"])
 

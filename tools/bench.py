@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
         sub_args, unknown = sub.parse_known_args(rest)
         if unknown and len(suites) == 1:
             sub.error(f"unknown arguments: {unknown}")
+        check = getattr(module, "check_arguments", None)
+        if check is not None:   # a suite's checks of its arguments taken together
+            check(sub, sub_args)
         sub_args.quick = args.quick
         results.update(module.run(sub_args))
     if args.json:

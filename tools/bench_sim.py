@@ -39,21 +39,33 @@ def add_arguments(parser) -> None:
 
 
 def sim_override(item: str) -> tuple[str, object]:
-    """"warm_start=0.5" -> ("warm_start", 0.5), the value read as YAML and checked against SimConfig:
-    an unknown key or a bad value is refused, with SimConfig's reason, before anything is timed."""
+    """"warm_start=0.5" -> ("warm_start", 0.5), the value read as YAML. SimConfig checks the overrides
+    together once all are parsed (`check_arguments`): some hold only in combination (solver
+    "wcsph" needs more substeps)."""
     import argparse
 
-    from fluidsim import SimConfig
     from fluidsim.configtools import ConfigError, parse_overrides
 
     try:
         ((key, value),) = parse_overrides([item]).items()
         if isinstance(value, dict):
             raise ConfigError(f"{key!r} is not a SimConfig field (a dotted key names a nested section)")
-        SimConfig().replace(**{key: value})
     except (ConfigError, TypeError, ValueError) as err:
         raise argparse.ArgumentTypeError(f"{item!r}: {err}") from None
     return key, value
+
+
+def check_arguments(parser, args) -> None:
+    """Refuse, before anything is timed, overrides that SimConfig refuses (an unknown key, a bad
+    value, a combination that does not hold), with SimConfig's reason."""
+    from fluidsim import SimConfig
+    from fluidsim.configtools import ConfigError
+
+    overrides = dict(args.overrides)
+    try:
+        SimConfig().replace(**overrides)
+    except (ConfigError, TypeError, ValueError) as err:
+        parser.error(f"--set {overrides}: {err}")
 
 
 def moving_container_scene(world, n_target: int):
