@@ -31,9 +31,9 @@ reads rho/rho0 for both.
 
 import taichi as ti
 
+from .backend import initialized_arch
 from .config import SimConfig
 from .launch import FastKernel
-from .backend import initialized_arch
 from .sdf import dot, length, vec3
 
 

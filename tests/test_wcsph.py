@@ -25,7 +25,9 @@ def at_rest():
 
 def test_water_comes_to_rest_within_2_s(at_rest):
     """Issue 19's goal: the largest particle speed below 0.01 m/s from 2 s after the release on
-    (measured on AMD EPYC: from 1.88 s, 0.008 m/s at 2 s). PBF never gets there (0.12-0.16 m/s)."""
+    (measured on AMD EPYC: from 1.88 s, 0.008 m/s at 2 s). PBF never gets there (0.12-0.16 m/s).
+    The time is carried by the last few particles to settle, so it moves with the viscosity
+    (alpha 0.04: 2.11 s) and may with a CPU's rounding; the median speed does not (0.001 m/s)."""
     r = at_rest
     assert r["particles_kept"]
     assert r["rest_time_s"] is not None and r["rest_time_s"] <= 2.0, (r["max_speed_at_settle"], r["max_speed_end"])
