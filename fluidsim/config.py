@@ -83,17 +83,18 @@ class SimConfig:
     solver: str = "pbf"
     """The fluid solver: "pbf" (Position Based Fluids, `fluidsim.pbf`; the tasks') or "wcsph"
     (weakly compressible SPH in conservative form, `fluidsim.wcsph`: one explicit step per
-    substep, so it needs about 30 substeps per inner step; see sound_speed)."""
+    substep, so it needs about 30 substeps per inner step; see sound_speed). Choose it before the
+    scene is built: `World.add_ball` tabulates the ball's ghost fluid for the solver's kernel."""
     sound_speed: float = 20.0
     """WCSPH only: the numerical sound speed c (m/s) of p = rho0 c^2 max(rho/rho0 - 1, 0). Water
-    h deep is compressed by about g h / c^2 at its floor (0.5% for 0.2 m at 20 m/s); the substep
+    d deep is compressed by about g d / c^2 at its floor (0.5% for 0.2 m at 20 m/s); the substep
     must satisfy substep_dt <= WCSPH_CFL x spacing / c."""
     artificial_viscosity: float = 0.03
     """WCSPH only: Monaghan's artificial viscosity alpha (no unit), on approaching pairs."""
     bulk_viscosity: float = 0.3
-    """WCSPH only: kinematic bulk viscosity (m^2/s), a pressure -rho0 zeta div(v) where the water
-    is compressed: it damps the column's acoustic modes (which a weakly compressible fluid has and
-    water, far stiffer, has at inaudible amplitude), not the flow, which is divergence-free."""
+    """WCSPH only: kinematic bulk viscosity zeta (m^2/s), a pressure -rho0 zeta div(v) where the
+    water is compressed: it damps the acoustic modes that a 20 m/s sound speed gives a tank of
+    water (water's own, at 1500 m/s, are far smaller), not the flow, which is divergence-free."""
     collision_distance_factor: float = 0.5
     """Particles are kept this many spacings away from solid surfaces."""
     friction_rate: float = 0.0
@@ -162,10 +163,8 @@ class SimConfig:
             raise ValueError(f"SimConfig.warm_start must lie in [0, 1], got {self.warm_start!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"SimConfig.solver must be one of {', '.join(SOLVERS)}; got {self.solver!r}")
-        for name in ("sound_speed",):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"SimConfig.{name} must be a positive finite number, got {value!r}")
+        if not (isinstance(self.sound_speed, (int, float)) and math.isfinite(self.sound_speed) and self.sound_speed > 0):
+            raise ValueError(f"SimConfig.sound_speed must be a positive finite number, got {self.sound_speed!r}")
         for name in ("artificial_viscosity", "bulk_viscosity"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
