@@ -14,6 +14,7 @@ policy:
   radius2: 0.4
   ratio1: 0.5
   ratio2: 0.25
+  neighbor_selection: nearest
   skip_connections: true
   dropout: 0.5
   target_scale: 250.0
@@ -34,8 +35,12 @@ train:
   epochs: 20
   batch_size: 24
   lr: 0.0001
+  lr_schedule: constant
+  warmup_steps: 0
   seed: 0
   cache_plans: true
+  resample_points: false
+  action_labels: executed
   compile: false
   threads: 0
   device: cpu
